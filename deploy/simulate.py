@@ -1,0 +1,200 @@
+"""The paper's experiment in one process: plant, estimator and controller in lock-step, no network.
+
+The arm starts at rest at home holding the object, follows a quintic to the grasp pose and holds
+it. The same libraries run here as in the distributed services, so the two cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from gateway.sim.plant import PlantConfig, SimulatedArm
+from services.controller.pd_gravity import PDGravityController
+from services.controller.trajectory import QuinticTrajectory
+from services.estimator.core import EstimatorConfig, MassEstimator
+from services.estimator.mass import GraspPoint
+from shared.payload import Payload
+from shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
+from shared.robot_model import RobotModel
+
+STOP_SPEED = 0.01
+"""rad/s: the arm is at rest once every true joint speed stays below this for the rest of the run."""
+SETTLE_BAND = 0.02
+"""The estimate has settled once it stays within ±2% of the true mass."""
+
+
+class SimulationConfig(BaseModel):
+    """One run of ``armscale simulate``."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    robot: str = Field(default=DEFAULT_ROBOT, description="Shipped robot name (ignored with urdf).")
+    urdf: Path | None = Field(default=None, description="URDF of an arm that has no shipped profile.")
+    base_frame: str | None = Field(default=None, description="Base frame for urdf.")
+    tip_frame: str | None = Field(default=None, description="Tip frame for urdf.")
+    mass_kg: float = Field(default=0.25, ge=0, le=100, description="True object mass, kg.")
+    com_offset: tuple[float, float, float] | None = Field(
+        default=None, description="True object CoM in the grasp frame, m; default: the profile's grasp point."
+    )
+    goal: list[float] | None = Field(default=None, description="Goal pose, rad; default: the grasp pose.")
+    duration_s: float = Field(default=20.0, gt=0, le=3600, description="Simulated time, s.")
+    seed: int = Field(default=0, ge=0, description="Noise seed.")
+    noise_counts: int | None = Field(default=None, ge=0, le=1000, description="Encoder noise, ±counts.")
+    param_error: float = Field(
+        default=0.0, gt=-1, lt=10, description="Estimator's link masses and inertias scaled by 1 + this."
+    )
+    mean_speed: float = Field(default=0.5, gt=0, le=10, description="Trajectory mean speed, rad/s.")
+    plant: PlantConfig = Field(default_factory=PlantConfig, description="Plant sampling and sensors.")
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator settings.")
+
+    @model_validator(mode="after")
+    def _urdf_needs_frames(self) -> SimulationConfig:
+        if self.urdf is not None and (self.base_frame is None or self.tip_frame is None):
+            raise ValueError("--urdf needs --base and --tip")
+        return self
+
+
+@dataclass
+class Trace:
+    """Time series of one run, one row per sample."""
+
+    t: list[float] = field(default_factory=list)
+    q_true: list[np.ndarray] = field(default_factory=list)
+    q_measured: list[np.ndarray] = field(default_factory=list)
+    q_desired: list[np.ndarray] = field(default_factory=list)
+    q_ekf: list[np.ndarray] = field(default_factory=list)
+    q_smo: list[np.ndarray] = field(default_factory=list)
+    v_true: list[np.ndarray] = field(default_factory=list)
+    v_ekf: list[np.ndarray] = field(default_factory=list)
+    v_smo: list[np.ndarray] = field(default_factory=list)
+    tau_o: list[np.ndarray] = field(default_factory=list)
+    mass: list[float] = field(default_factory=list)
+    std: list[float] = field(default_factory=list)
+    reason: list[str] = field(default_factory=list)
+
+
+@dataclass
+class SimulationResult:
+    config: SimulationConfig
+    profile: RobotProfile
+    trace: Trace
+    summary: dict[str, object]
+
+
+def prepare(config: SimulationConfig) -> tuple[RobotProfile, RobotModel]:
+    """The profile and model of the configured arm; raises ValueError with a one-line reason."""
+    if config.urdf is not None:
+        assert config.base_frame is not None and config.tip_frame is not None
+        profile = custom_profile(config.urdf, config.base_frame, config.tip_frame)
+    else:
+        profile = load_profile(config.robot)
+    robot = load_robot(profile)
+    if config.goal is not None and len(config.goal) != robot.n:
+        raise ValueError(f"--goal has {len(config.goal)} values, {profile.name} has {robot.n} joints")
+    return profile, robot
+
+
+def run(config: SimulationConfig) -> SimulationResult:
+    profile, robot = prepare(config)
+    offset = profile.grasp_offset if config.com_offset is None else config.com_offset
+    payload = Payload(mass_kg=config.mass_kg, frame=profile.grasp_frame, com_offset=offset)
+    plant_config = config.plant.model_copy(
+        update={
+            "seed": config.seed,
+            "position_counts_per_rev": profile.position_counts_per_rev,
+            "torque_bits": profile.torque_bits,
+            "position_noise_counts": (
+                profile.position_noise_counts if config.noise_counts is None else config.noise_counts
+            ),
+        }
+    )
+    plant = SimulatedArm(robot, payload, plant_config)
+    nominal = robot.with_parameter_error(config.param_error) if config.param_error else robot
+    goal = np.array(profile.grasp_pose if config.goal is None else config.goal, dtype=float)
+    home = np.array(profile.home_pose, dtype=float)
+    grasp = GraspPoint(profile.grasp_frame, np.array(profile.grasp_offset, dtype=float))
+    estimator = MassEstimator(
+        nominal, profile.smo_lambda, profile.smo_alpha, grasp, config.estimator, plant.dt, goal
+    )
+    controller = PDGravityController(nominal, np.array(profile.kp), np.array(profile.kd))
+    trajectory = QuinticTrajectory(home, goal, config.mean_speed)
+
+    sample = plant.reset(home)
+    tick = estimator.reset(sample)
+    trace = Trace()
+    steps = round(config.duration_s / plant.dt)
+    for _ in range(steps):
+        q_d, v_d, _ = trajectory.sample(sample.stamp_s)
+        command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d)
+        sample = plant.step(command.tau)
+        tick = estimator.update(sample)
+        trace.t.append(sample.stamp_s)
+        trace.q_true.append(plant.q.copy())
+        trace.v_true.append(plant.v.copy())
+        trace.q_measured.append(sample.q)
+        trace.q_desired.append(q_d)
+        trace.q_ekf.append(tick.q_ekf)
+        trace.q_smo.append(tick.q_smo)
+        trace.v_ekf.append(tick.v_ekf)
+        trace.v_smo.append(tick.v_smo)
+        trace.tau_o.append(tick.tau_o)
+        trace.mass.append(math.nan if tick.mass_kg is None else tick.mass_kg)
+        trace.std.append(tick.std_kg)
+        trace.reason.append(tick.reason)
+    summary = summarize(trace, config.mass_kg)
+    summary.update(
+        method=config.estimator.method,
+        robot=profile.name,
+        param_error=config.param_error,
+        seed=config.seed,
+        trajectory_duration_s=round(trajectory.duration, 4),
+        torque_clamped_ticks=controller.clamp_count,
+    )
+    if config.estimator.method == "paper" and estimator.paper_joint is not None:
+        summary["paper_joint"] = robot.joint_names[estimator.paper_joint]
+    return SimulationResult(config, profile, trace, summary)
+
+
+def summarize(trace: Trace, true_mass: float) -> dict[str, object]:
+    """The run's figures of merit (see README, "What the numbers mean")."""
+    t = np.array(trace.t)
+    mass = np.array(trace.mass)
+    speed = np.max(np.abs(np.array(trace.v_true)), axis=1)
+    moving = np.nonzero(speed >= STOP_SPEED)[0]
+    stop_index = 0 if moving.size == 0 else int(moving[-1]) + 1
+    stop_time = float(t[stop_index]) if stop_index < t.size else None
+    valid = ~np.isnan(mass)
+    estimate = float(mass[valid][-1]) if valid.any() else None
+    final_std = float(trace.std[int(np.nonzero(valid)[0][-1])]) if valid.any() else None
+    summary: dict[str, object] = {
+        "true_mass_kg": true_mass,
+        "estimated_mass_kg": _round(estimate),
+        "std_kg": _round(final_std),
+        "error_pct": None,
+        "stop_time_s": _round(stop_time),
+        "settle_time_s": None,
+        "overshoot_pct": None,
+        "final_reason": trace.reason[-1] if trace.reason else None,
+    }
+    if true_mass > 0 and estimate is not None:
+        summary["error_pct"] = _round(100.0 * (estimate - true_mass) / true_mass)
+        summary["overshoot_pct"] = _round(max(0.0, 100.0 * (float(np.max(mass[valid])) - true_mass) / true_mass))
+        if stop_time is not None:
+            inside = valid & (np.abs(mass - true_mass) <= SETTLE_BAND * true_mass)
+            outside_after_stop = np.nonzero(~inside[stop_index:])[0]
+            if outside_after_stop.size == 0:
+                summary["settle_time_s"] = 0.0
+            elif outside_after_stop[-1] + stop_index + 1 < t.size:
+                summary["settle_time_s"] = _round(float(t[outside_after_stop[-1] + stop_index + 1]) - stop_time)
+    return summary
+
+
+def _round(value: float | None) -> float | None:
+    if value is None or not math.isfinite(value):
+        return None
+    return round(value, 5)

@@ -1,0 +1,164 @@
+"""The simulated arm: rigid-body dynamics of arm plus payload, with Dynamixel-like sensors and drives.
+
+Integration is classical RK4 with the torque held constant over each sample (a zero-order hold,
+as a motor driver does). RK4 rather than semi-implicit Euler: the payload shows up as torques of a
+few hundredths of a newton-metre, so the plant's own integration error must sit far below that,
+and RK4 at 1 ms is ~1e-9 rad per step on these arms where semi-implicit Euler is ~1e-5. Its one
+weakness is stiffness (explicit methods diverge when h·|eig(M⁻¹B)| > 2.8), so the internal step is
+shortened automatically when an arm's damping-to-inertia ratio demands it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.payload import Payload
+from shared.robot_model import RobotModel
+
+
+class PlantConfig(BaseModel):
+    """How the simulated arm is sampled, actuated and sensed."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    sample_rate_hz: float = Field(default=250.0, gt=1.0, le=10_000.0, description="Sampling rate, Hz.")
+    max_internal_step_s: float = Field(
+        default=1e-3, gt=0.0, le=1e-3, description="Longest RK4 step inside one sample, s (at most 1 ms)."
+    )
+    position_counts_per_rev: int = Field(default=4096, ge=16, le=2**24, description="Encoder resolution.")
+    position_noise_counts: int = Field(
+        default=2, ge=0, le=1000, description="Uniform integer noise added to each reading, ±counts."
+    )
+    torque_bits: int | None = Field(
+        default=10, ge=2, le=24, description="Torque resolution over ±effort limit, bits; None = exact."
+    )
+    seed: int = Field(default=0, ge=0, description="Seed of the sensor noise.")
+
+
+@dataclass(frozen=True)
+class JointSample:
+    """One sample as a gateway reports it.
+
+    Attributes:
+        stamp_s: sample time, s (monotonic, from the plant's clock).
+        seq: sample number, starting at 0.
+        q: measured joint positions (n,), rad, after quantization and noise.
+        tau_applied: torque (n,), N·m, actually applied during the interval that ends at this
+            sample, after clamping and quantization. Zero for the first sample.
+        clamped: which joints had their command clamped to the effort limit (n,) bool.
+    """
+
+    stamp_s: float
+    seq: int
+    q: np.ndarray
+    tau_applied: np.ndarray
+    clamped: np.ndarray
+
+
+class TorqueActuator:
+    """Clamp to ±limit, then quantize to ``bits`` over [-limit, limit] (None: no quantization)."""
+
+    def __init__(self, effort_limit: np.ndarray, bits: int | None) -> None:
+        self.effort_limit = np.asarray(effort_limit, dtype=float)
+        self.step = None if bits is None else 2.0 * self.effort_limit / 2**bits
+
+    def apply(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        clamped = np.abs(command) > self.effort_limit
+        tau = np.clip(command, -self.effort_limit, self.effort_limit)
+        if self.step is not None:
+            # Dynamixel Goal Current is a signed integer: round to the nearest level, stay in range.
+            levels = np.round(tau / self.step)
+            max_level = np.floor(self.effort_limit / self.step)
+            tau = np.clip(levels, -max_level, max_level) * self.step
+        return tau, clamped
+
+
+class PositionEncoder:
+    """An absolute encoder: ``counts_per_rev`` counts per turn plus uniform integer noise."""
+
+    def __init__(self, counts_per_rev: int, noise_counts: int, rng: np.random.Generator) -> None:
+        self.resolution = 2.0 * math.pi / counts_per_rev
+        self.noise_counts = noise_counts
+        self.rng = rng
+
+    def read(self, q: np.ndarray) -> np.ndarray:
+        counts = np.round(q / self.resolution)
+        if self.noise_counts:
+            counts = counts + self.rng.integers(-self.noise_counts, self.noise_counts + 1, size=q.shape)
+        return counts * self.resolution
+
+
+class SimulatedArm:
+    """The arm plus payload, advanced one sample per :meth:`step`.
+
+    Args:
+        robot: the empty arm; the plant adds ``payload`` to its own copy.
+        payload: the object in the gripper (mass 0 for none).
+        config: sampling, sensor and actuator settings.
+    """
+
+    def __init__(self, robot: RobotModel, payload: Payload, config: PlantConfig) -> None:
+        self.config = config
+        self.empty_robot = robot
+        self.robot = robot.with_payload(payload)
+        self.payload = payload
+        self.dt = 1.0 / config.sample_rate_hz
+        self.actuator = TorqueActuator(self.robot.effort_limit, config.torque_bits)
+        self.encoder = PositionEncoder(
+            config.position_counts_per_rev, config.position_noise_counts, np.random.default_rng(config.seed)
+        )
+        self.q = np.zeros(self.robot.n)
+        self.v = np.zeros(self.robot.n)
+        self.seq = 0
+        self.substeps = 1
+
+    def reset(self, q0: np.ndarray) -> JointSample:
+        """Place the arm at rest at ``q0`` and return the first sample."""
+        self.q = np.array(q0, dtype=float)
+        self.v = np.zeros(self.robot.n)
+        self.seq = 0
+        self.substeps = self._substeps_for(self.q)
+        return JointSample(0.0, 0, self.encoder.read(self.q), np.zeros(self.robot.n), np.zeros(self.robot.n, bool))
+
+    def set_payload(self, payload: Payload) -> None:
+        """Grasp or release: the arm's own dynamics change from the next step on."""
+        self.payload = payload
+        self.robot = self.empty_robot.with_payload(payload)
+
+    def step(self, command: np.ndarray) -> JointSample:
+        """Apply ``command`` (n,) N·m for one sample period and return the next sample."""
+        if command.shape != (self.robot.n,) or not np.all(np.isfinite(command)):
+            raise ValueError(f"torque command must be {self.robot.n} finite values, got {command}")
+        tau, clamped = self.actuator.apply(command)
+        h = self.dt / self.substeps
+        for _ in range(self.substeps):
+            self._rk4(tau, h)
+        self.seq += 1
+        return JointSample(self.seq * self.dt, self.seq, self.encoder.read(self.q), tau, clamped)
+
+    def _rk4(self, tau: np.ndarray, h: float) -> None:
+        fd = self.robot.forward_dynamics
+        q, v = self.q, self.v
+        a1 = fd(q, v, tau)
+        q2, v2 = q + 0.5 * h * v, v + 0.5 * h * a1
+        a2 = fd(q2, v2, tau)
+        q3, v3 = q + 0.5 * h * v2, v + 0.5 * h * a2
+        a3 = fd(q3, v3, tau)
+        q4, v4 = q + h * v3, v + h * a3
+        a4 = fd(q4, v4, tau)
+        self.q = q + h / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
+        self.v = v + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+
+    def _substeps_for(self, q: np.ndarray) -> int:
+        """Enough substeps for h ≤ max_internal_step_s and h·ρ(M⁻¹B) ≤ 1, well inside RK4's 2.8."""
+        damping_rate = float(np.max(np.abs(np.linalg.eigvals(
+            np.linalg.solve(self.robot.mass_matrix(q), np.diag(self.robot.damping))
+        ))))
+        h = self.config.max_internal_step_s
+        if damping_rate > 0:
+            h = min(h, 1.0 / damping_rate)
+        return max(1, math.ceil(self.dt / h - 1e-9))

@@ -1,0 +1,101 @@
+"""Discrete extended Kalman filter on the joint state, for the controller's smooth q̂ and q̂̇.
+
+State x = [q; q̇] (2n,), rad and rad/s. The process model is the empty arm's forward dynamics
+(ABA), advanced by semi-implicit Euler over one sample:
+
+    q̇⁺ = q̇ + h·f(q, q̇, u),    q⁺ = q + h·q̇⁺
+
+and its Jacobian F comes from Pinocchio's analytic ABA derivatives at every step (the authors'
+code used a constant matrix). The measurement is z = q (H = [I 0]).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from shared.robot_model import RobotModel
+
+
+class EKFConfig(BaseModel):
+    """EKF noise settings (the paper: Q = 0.003·I₁₄, R = 0.001·I₇)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    process_noise: float = Field(
+        default=0.003, gt=0, le=1e6,
+        description="Q: continuous-time process noise intensity on each state, (rad or rad/s)²/s.",
+    )
+    measurement_noise: float = Field(default=0.001, gt=0, le=1e3, description="R: position variance, rad².")
+    initial_velocity_variance: float = Field(default=0.01, gt=0, le=1e6, description="P₀ on q̇, (rad/s)².")
+
+
+class ExtendedKalmanFilter:
+    """EKF with the prior, posterior and innovation of the last step kept for telemetry.
+
+    Attributes:
+        x: posterior state (2n,). ``q`` and ``v`` are views of its halves.
+        P: posterior covariance (2n, 2n).
+        F: last transition Jacobian (2n, 2n).
+        Q: process noise per step, Q·h (2n, 2n).
+        R: measurement noise (n, n).
+        x_prior, P_prior: the last prediction, before the measurement.
+        y: last innovation z − q⁻ (n,), rad.
+        S: last innovation covariance (n, n).
+        K: last Kalman gain (2n, n).
+    """
+
+    def __init__(self, robot: RobotModel, config: EKFConfig, h: float) -> None:
+        self.robot = robot
+        n = robot.n
+        self.n = n
+        self.h = h
+        # The paper's Q is a rate (its EKF is continuous-time); one sample integrates it over h.
+        self.Q = np.eye(2 * n) * config.process_noise * h
+        self.R = np.eye(n) * config.measurement_noise
+        self._p0_velocity = config.initial_velocity_variance
+        self.x = np.zeros(2 * n)
+        self.P = np.eye(2 * n)
+        self.F = np.eye(2 * n)
+        self.x_prior = self.x.copy()
+        self.P_prior = self.P.copy()
+        self.y = np.zeros(n)
+        self.S = self.R.copy()
+        self.K = np.zeros((2 * n, n))
+
+    @property
+    def q(self) -> np.ndarray:
+        return self.x[: self.n]
+
+    @property
+    def v(self) -> np.ndarray:
+        return self.x[self.n :]
+
+    def reset(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
+        n = self.n
+        self.x = np.concatenate([q, np.zeros(n) if v is None else v]).astype(float)
+        self.P = np.diag(np.concatenate([np.diag(self.R), np.full(n, self._p0_velocity)]))
+
+    def predict(self, tau: np.ndarray) -> None:
+        """Propagate over one sample with ``tau`` (n,) N·m applied."""
+        n, h = self.n, self.h
+        q, v = self.q, self.v
+        a = self.robot.forward_dynamics(q, v, tau)
+        da_dq, da_dv, _ = self.robot.forward_dynamics_derivatives(q, v, tau)
+        v_next = v + h * a
+        self.x_prior = np.concatenate([q + h * v_next, v_next])
+        eye = np.eye(n)
+        self.F = np.block([[eye + h * h * da_dq, h * eye + h * h * da_dv], [h * da_dq, eye + h * da_dv]])
+        self.P_prior = self.F @ self.P @ self.F.T + self.Q
+
+    def update(self, z: np.ndarray) -> None:
+        """Correct with measured positions ``z`` (n,) rad."""
+        n = self.n
+        self.y = z - self.x_prior[:n]
+        self.S = self.P_prior[:n, :n] + self.R
+        self.K = np.linalg.solve(self.S, self.P_prior[:n, :]).T
+        self.x = self.x_prior + self.K @ self.y
+        # Joseph form: stays symmetric positive definite under rounding, where (I − KH)P does not.
+        i_kh = np.eye(2 * n)
+        i_kh[:, :n] -= self.K
+        self.P = i_kh @ self.P_prior @ i_kh.T + self.K @ self.R @ self.K.T

@@ -1,0 +1,78 @@
+"""A stateful, vector-valued Butterworth low-pass, one sample at a time."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import signal
+
+
+class ButterworthLowpass:
+    """Order-``order`` Butterworth low-pass over ``channels`` independent signals.
+
+    Second-order sections (``scipy.signal.butter(..., output="sos")``) rather than a transfer
+    function: at a 1 Hz cutoff and 250 Hz sampling the poles sit within 0.03 of z = 1, where the
+    expanded polynomial's coefficients lose most of their significant digits; cascaded biquads keep
+    the response exact to rounding.
+
+    Args:
+        cutoff_hz: -3 dB frequency, Hz (the paper says 1 Hz; the authors' code used 1 rad/s).
+        sample_rate_hz: sampling rate, Hz.
+        channels: number of signals filtered side by side.
+        order: filter order (the paper uses 4).
+    """
+
+    def __init__(self, cutoff_hz: float, sample_rate_hz: float, channels: int, order: int = 4) -> None:
+        if not 0.0 < cutoff_hz < sample_rate_hz / 2.0:
+            raise ValueError(f"cutoff {cutoff_hz} Hz must be in (0, {sample_rate_hz / 2} Hz)")
+        self.cutoff_hz = cutoff_hz
+        self.sos = signal.butter(order, cutoff_hz, btype="low", fs=sample_rate_hz, output="sos")
+        self.channels = channels
+        self._zi_unit = signal.sosfilt_zi(self.sos)
+        self.zi = np.zeros((self.sos.shape[0], 2, channels))
+
+    def reset(self, value: np.ndarray | None = None) -> None:
+        """Start from rest (zero) or from steady state at ``value`` (channels,)."""
+        if value is None:
+            self.zi = np.zeros((self.sos.shape[0], 2, self.channels))
+        else:
+            self.zi = self._zi_unit[:, :, np.newaxis] * np.asarray(value, dtype=float)[np.newaxis, np.newaxis, :]
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Filter one sample (channels,) and return the output (channels,)."""
+        y, self.zi = signal.sosfilt(self.sos, x[np.newaxis, :], axis=0, zi=self.zi)
+        return y[0]
+
+
+class WindowedSlope:
+    """Velocity as the least-squares slope of the last ``window`` position samples.
+
+    An unbiased average velocity over the window, delayed by half of it. With ±2 counts of encoder
+    noise (σ ≈ 2.2 mrad) and 63 samples at 250 Hz its noise is ≈ 4 mrad/s, against ≈ 27 mrad/s
+    for the SMO velocity at rest, whose sign() injection kicks it by h·α every sample.
+
+    Args:
+        window: samples in the fit (≥ 2).
+        sample_period_s: sample period, s.
+        channels: signals fitted side by side.
+    """
+
+    def __init__(self, window: int, sample_period_s: float, channels: int) -> None:
+        if window < 2:
+            raise ValueError(f"window must hold at least 2 samples, got {window}")
+        centred = np.arange(window) - (window - 1) / 2.0
+        self.weights = centred / (float(centred @ centred) * sample_period_s)
+        self.buffer = np.zeros((window, channels))
+        self.count = 0
+
+    def reset(self) -> None:
+        self.buffer[:] = 0.0
+        self.count = 0
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Add one sample (channels,); return the slope (channels,), zero until the window fills."""
+        self.buffer = np.roll(self.buffer, -1, axis=0)
+        self.buffer[-1] = x
+        self.count += 1
+        if self.count < len(self.weights):
+            return np.zeros(self.buffer.shape[1])
+        return self.weights @ self.buffer

@@ -1,0 +1,191 @@
+"""Robot profiles: what armscale needs to know about an arm beyond its URDF.
+
+The shipped profiles live beside their model files in ``shared/robots/<name>.toml``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from shared.payload import Payload
+from shared.robot_model import RobotModel, RobotModelError
+
+ROBOTS_DIR = Path(str(resources.files("shared") / "robots"))
+DEFAULT_ROBOT = "justina"
+
+
+
+class RobotProfile(BaseModel):
+    """One arm: its chain, gravity, grasp point, sensors, default gains and experiment poses.
+
+    Joint-indexed lists have one entry per chain joint; their length is checked against the
+    model by :func:`load_robot`.
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    name: str = Field(min_length=1, description="Robot name, also the Zenoh key prefix segment.")
+    description: str = Field(default="", description="Human description.")
+    urdf: str = Field(min_length=1, description="URDF path; relative paths are resolved beside the profile.")
+    base_frame: str = Field(min_length=1, description="Frame the chain starts at; gravity is given in it.")
+    tip_frame: str = Field(min_length=1, description="Last frame of the chain.")
+    locked_joints: dict[str, float] = Field(
+        default_factory=dict, description="Positions (rad or m) of joints outside the chain; others at 0."
+    )
+    gravity: tuple[float, float, float] = Field(description="Gravity in base_frame, m/s².")
+    grasp_frame: str = Field(min_length=1, description="Frame the grasped object is attached to.")
+    grasp_offset: tuple[float, float, float] = Field(
+        default=(0.0, 0.0, 0.0), description="Default object CoM in grasp_frame, m."
+    )
+    effort_limits: list[float] | None = Field(
+        default=None, description="Per-joint effort limits overriding the URDF's, N·m."
+    )
+    torque_bits: int = Field(default=10, ge=2, le=24, description="Torque command resolution over ±limit, bits.")
+    position_counts_per_rev: int = Field(default=4096, ge=16, le=2**24, description="Encoder counts per rev.")
+    position_noise_counts: int = Field(default=2, ge=0, le=1000, description="Uniform integer noise, ±counts.")
+    smo_lambda: float = Field(gt=0, le=1e4, description="Super-twisting λ, rad^½/s.")
+    smo_alpha: float = Field(gt=0, le=1e5, description="Super-twisting α, rad/s².")
+    kp: list[float] = Field(description="PD+ proportional gains, N·m/rad.")
+    kd: list[float] = Field(description="PD+ derivative gains, N·m·s/rad.")
+    home_pose: list[float] = Field(description="Start pose of the experiment, rad.")
+    grasp_pose: list[float] = Field(description="Pose the experiment moves to and holds, rad.")
+    urdf_dir: Path = Field(default=ROBOTS_DIR, description="Directory relative URDF paths resolve against.")
+
+    @model_validator(mode="after")
+    def _gains_non_negative(self) -> RobotProfile:
+        for field in ("kp", "kd"):
+            if any(g < 0 for g in getattr(self, field)):
+                raise ValueError(f"{field} gains must be >= 0")
+        return self
+
+    @property
+    def urdf_path(self) -> Path:
+        path = Path(self.urdf)
+        return path if path.is_absolute() else self.urdf_dir / path
+
+    def default_payload(self, mass_kg: float) -> Payload:
+        return Payload(mass_kg=mass_kg, frame=self.grasp_frame, com_offset=self.grasp_offset)
+
+
+class ProfileError(ValueError):
+    """A robot name or profile that cannot be used."""
+
+
+def shipped_robots() -> list[str]:
+    return sorted(p.stem for p in ROBOTS_DIR.glob("*.toml"))
+
+
+def load_profile(name: str) -> RobotProfile:
+    """The shipped profile called ``name``."""
+    path = ROBOTS_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise ProfileError(f"unknown robot '{name}' (shipped robots: {', '.join(shipped_robots())})")
+    return load_profile_file(path, name=name)
+
+
+def load_profile_file(path: Path, name: str | None = None) -> RobotProfile:
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ProfileError(f"cannot read robot profile {path}: {e}") from e
+    data.setdefault("name", name or path.stem)
+    data.setdefault("urdf_dir", str(path.parent))
+    try:
+        return RobotProfile.model_validate(data)
+    except ValidationError as e:
+        raise ProfileError(f"invalid robot profile {path}: {_first_error(e)}") from e
+
+
+def load_robot(profile: RobotProfile) -> RobotModel:
+    """The profile's model, with every joint-indexed field checked against its joint count."""
+    model = RobotModel(
+        profile.urdf_path,
+        profile.base_frame,
+        profile.tip_frame,
+        profile.gravity,
+        profile.locked_joints,
+        profile.effort_limits,
+    )
+    for field in ("kp", "kd", "home_pose", "grasp_pose"):
+        values = getattr(profile, field)
+        if len(values) != model.n:
+            raise ProfileError(
+                f"profile '{profile.name}': {field} has {len(values)} values, the arm has {model.n} joints"
+            )
+    model.frame_id(profile.grasp_frame)
+    return model
+
+
+def custom_profile(
+    urdf: Path,
+    base_frame: str,
+    tip_frame: str,
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81),
+    max_payload_kg: float = 1.0,
+) -> RobotProfile:
+    """A profile for an arm armscale has never seen, with nothing set by hand.
+
+    * Grasp point: the tip frame's origin.
+    * Home: every joint at 0, or mid-range where 0 is outside its limits.
+    * Grasp pose: of 256 seeded poses within 1 rad of home and inside the limits, the one where
+      1 kg at the grasp point loads the joints most (largest ‖J_cᵀ g‖): a well-conditioned lever.
+    * PD gains: a critically damped 0.5 Hz joint on M(home)'s diagonal, Kp = M_jj·ω²,
+      Kd = max(2·M_jj·ω − B_j, 0).
+    * SMO: Levant's super-twisting rule α = 1.1·L, λ = 1.5·√L, with L the largest disturbance
+      acceleration |M⁻¹·J_cᵀ g|·max_payload_kg over those poses, doubled for margin.
+    """
+    robot = RobotModel(urdf, base_frame, tip_frame, gravity)
+    lower = np.where(np.isfinite(robot.lower_limit), robot.lower_limit, -np.pi)
+    upper = np.where(np.isfinite(robot.upper_limit), robot.upper_limit, np.pi)
+    home = np.where((lower <= 0) & (upper >= 0), 0.0, 0.5 * (lower + upper))
+    rng = np.random.default_rng(0)
+    candidates = np.clip(home + rng.uniform(-1.0, 1.0, size=(256, robot.n)), lower, upper)
+    offset = np.zeros(3)
+    loads = [np.linalg.norm(robot.payload_gravity_regressor(q, tip_frame, offset)) for q in candidates]
+    grasp_pose = candidates[int(np.argmax(loads))]
+    disturbance = max(
+        float(np.max(np.abs(np.linalg.solve(robot.mass_matrix(q), robot.payload_gravity_regressor(q, tip_frame, offset)))))
+        for q in candidates
+    )
+    bound = 2.0 * disturbance * max_payload_kg
+    omega = 2.0 * np.pi * 0.5
+    inertia = np.diag(robot.mass_matrix(home))
+    return RobotProfile(
+        name=Path(urdf).stem,
+        description=f"automatic profile for {Path(urdf).name}",
+        urdf=str(Path(urdf).resolve()),
+        base_frame=base_frame,
+        tip_frame=tip_frame,
+        gravity=gravity,
+        grasp_frame=tip_frame,
+        smo_lambda=1.5 * np.sqrt(bound),
+        smo_alpha=1.1 * bound,
+        kp=list(inertia * omega**2),
+        kd=list(np.maximum(2.0 * inertia * omega - robot.damping, 0.0)),
+        home_pose=list(home),
+        grasp_pose=list(grasp_pose),
+    )
+
+
+def _first_error(e: ValidationError) -> str:
+    err = e.errors()[0]
+    where = ".".join(str(p) for p in err["loc"]) or "profile"
+    return f"{where}: {err['msg']}"
+
+
+__all__ = [
+    "DEFAULT_ROBOT",
+    "ProfileError",
+    "RobotModelError",
+    "RobotProfile",
+    "custom_profile",
+    "load_profile",
+    "load_profile_file",
+    "load_robot",
+    "shipped_robots",
+]
