@@ -22,8 +22,11 @@ from shared.payload import Payload
 from shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
 from shared.robot_model import RobotModel
 
-STOP_SPEED = 0.01
-"""rad/s: the arm is at rest once every true joint speed stays below this for the rest of the run."""
+STOP_BAND_RAD = 0.005
+"""rad: the arm is at rest once every true joint position stays within this of its final value (the mean
+over the run's last second) for the rest of the run: about 3 encoder counts, so that the dither of a light
+arm under quantized torque and encoder noise (Katana: ±1-2 counts) counts as rest, as a step response's
+settling band does."""
 SETTLE_BAND = 0.02
 """The estimate has settled once it stays within ±2% of the true mass."""
 
@@ -49,6 +52,9 @@ class SimulationConfig(BaseModel):
         default=0.0, gt=-1, lt=10, description="Estimator's link masses and inertias scaled by 1 + this."
     )
     mean_speed: float = Field(default=0.5, gt=0, le=10, description="Trajectory mean speed, rad/s.")
+    hold_before_s: float = Field(
+        default=0.5, ge=0, le=3600, description="Time the arm holds still at home before it moves, s."
+    )
     plant: PlantConfig = Field(default_factory=PlantConfig, description="Plant sampling and sensors.")
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator settings.")
 
@@ -121,8 +127,8 @@ def run(config: SimulationConfig) -> SimulationResult:
     estimator = MassEstimator(
         nominal, profile.smo_lambda, profile.smo_alpha, grasp, config.estimator, plant.dt, goal
     )
-    controller = PDGravityController(nominal, np.array(profile.kp), np.array(profile.kd))
-    trajectory = QuinticTrajectory(home, goal, config.mean_speed)
+    controller = PDGravityController(nominal, np.array(profile.kp), np.array(profile.kd), grasp)
+    trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s)
 
     sample = plant.reset(home)
     tick = estimator.reset(sample)
@@ -130,7 +136,7 @@ def run(config: SimulationConfig) -> SimulationResult:
     steps = round(config.duration_s / plant.dt)
     for _ in range(steps):
         q_d, v_d, _ = trajectory.sample(sample.stamp_s)
-        command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d)
+        command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d, tick.confident_mass_kg)
         sample = plant.step(command.tau)
         tick = estimator.update(sample)
         trace.t.append(sample.stamp_s)
@@ -164,8 +170,9 @@ def summarize(trace: Trace, true_mass: float) -> dict[str, object]:
     """The run's figures of merit (see README, "What the numbers mean")."""
     t = np.array(trace.t)
     mass = np.array(trace.mass)
-    speed = np.max(np.abs(np.array(trace.v_true)), axis=1)
-    moving = np.nonzero(speed >= STOP_SPEED)[0]
+    q_true = np.array(trace.q_true)
+    final_pose = q_true[t >= t[-1] - 1.0].mean(axis=0)
+    moving = np.nonzero(np.any(np.abs(q_true - final_pose) > STOP_BAND_RAD, axis=1))[0]
     stop_index = 0 if moving.size == 0 else int(moving[-1]) + 1
     stop_time = float(t[stop_index]) if stop_index < t.size else None
     valid = ~np.isnan(mass)

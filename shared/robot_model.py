@@ -166,6 +166,10 @@ class RobotModel:
         """Torque (n,) N·m for motion (q, v, a) from RNEA, damping ``B v`` included."""
         return pin.rnea(self.model, self.data, self.configuration(q), v, a).copy() + self.damping * v
 
+    def coriolis_matrix(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """C(q, v) (n, n) with Ṁ = C + Cᵀ, from ``computeCoriolisMatrix``."""
+        return pin.computeCoriolisMatrix(self.model, self.data, self.configuration(q), v).copy()
+
     def gravity_torque(self, q: np.ndarray) -> np.ndarray:
         """G(q) (n,) N·m: the torque that holds the arm still against gravity."""
         return pin.computeGeneralizedGravity(self.model, self.data, self.configuration(q)).copy()

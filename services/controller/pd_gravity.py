@@ -1,4 +1,9 @@
-"""PD + gravity control on the EKF states: u = G(q̂) + Kp(q_d − q̂) + Kd(q̇_d − q̂̇)."""
+"""PD + gravity control on the EKF states: u = G(q̂) + Kp(q_d − q̂) + Kd(q̇_d − q̂̇).
+
+Once the estimator is confident of the payload's mass m̂, G(q̂) also holds the payload's weight,
+−m̂·J_cᵀg: the arm then reaches its goal instead of sagging by m̂·g·l/Kp, which on a light arm
+with gentle gains (Katana's wrist) is tens of degrees.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.estimator.mass import GraspPoint
 from shared.robot_model import RobotModel
 
 
@@ -22,12 +28,14 @@ class PDGravityController:
 
     Args:
         robot: the nominal (empty-arm) model whose G(q) is compensated.
+        grasp: where the payload sits, for its gravity torque.
         kp: proportional gains (n,), N·m/rad.
         kd: derivative gains (n,), N·m·s/rad.
     """
 
-    def __init__(self, robot: RobotModel, kp: np.ndarray, kd: np.ndarray) -> None:
+    def __init__(self, robot: RobotModel, kp: np.ndarray, kd: np.ndarray, grasp: GraspPoint) -> None:
         self.robot = robot
+        self.grasp = grasp
         self.kp = np.asarray(kp, dtype=float)
         self.kd = np.asarray(kd, dtype=float)
         for name, gains in (("kp", self.kp), ("kd", self.kd)):
@@ -35,8 +43,13 @@ class PDGravityController:
                 raise ValueError(f"{name} must be {robot.n} finite non-negative gains, got {gains}")
         self.clamp_count = 0
 
-    def command(self, q_hat: np.ndarray, v_hat: np.ndarray, q_d: np.ndarray, v_d: np.ndarray) -> TorqueCommand:
+    def command(
+        self, q_hat: np.ndarray, v_hat: np.ndarray, q_d: np.ndarray, v_d: np.ndarray, payload_mass_kg: float = 0.0
+    ) -> TorqueCommand:
+        """Torque for EKF state (q̂, q̂̇) and desired (q_d, q̇_d), rad and rad/s, each (n,)."""
         u = self.robot.gravity_torque(q_hat) + self.kp * (q_d - q_hat) + self.kd * (v_d - v_hat)
+        if payload_mass_kg > 0.0:
+            u = u - payload_mass_kg * self.robot.payload_gravity_regressor(q_hat, self.grasp.frame, self.grasp.offset)
         limit = self.robot.effort_limit
         clamped = np.abs(u) > limit
         if clamped.any():

@@ -3,24 +3,27 @@
 Methods (``EstimatorConfig.method``):
 
 * ``paper`` - the paper, faithfully: super-twisting SMO, 4th-order Butterworth on the injection z2,
-  τ_o = M(q)·φ, m = −τ_j/(g·l·sin θ) on the joint the paper's rule picks, zero (no estimate)
-  while ‖q̂̇‖ exceeds the speed gate or |θ| is under its threshold.
+  τ_o = M(q)·φ, m = −τ_j/(g·l·sin θ) on the joint the paper's rule picks, no estimate while ‖q̂̇‖
+  exceeds the speed gate or θ is within the threshold of hanging.
 * ``smo`` - the same SMO, but all joints at once by least squares, τ_o ≈ m·J_cᵀ(g − c̈). Both sides
   go through the *same* Butterworth (LP[M·z2] ≈ m·LP[y]); filtering only τ_o, as the paper does,
   pairs a signal delayed by the filter's ~0.4 s group delay with an undelayed regressor.
-* ``hybrid`` (default) - the ``smo`` estimate while the arm moves; once it is still, recursive
-  least squares on the residual of the empty arm's dynamics taken straight from the samples,
-  in momentum form so that no acceleration is differentiated out of the encoder:
+* ``lsq`` (default) - recursive least squares on the residual of the empty arm's dynamics, taken
+  straight from the samples, in momentum form so that no acceleration is differentiated out of
+  the encoder (Ṁ = C + Cᵀ turns M·q̈ + C·q̇ into d/dt(M·q̇) − Cᵀ·q̇):
 
-      τ_o = G(q) + B·q̇ − u + d/dt(M(q)·q̇)      (the Coriolis terms, O(q̇²), are dropped)
+      τ_o = G(q) + B·q̇ − Cᵀ(q, q̇)·q̇ − u + d/dt(M(q)·q̇)
+      y   = −(G₁(q) − C₁ᵀ(q, q̇)·q̇ + d/dt(M₁(q)·q̇)),      τ_o = m·y
 
-  Both τ_o and the regressor y = J_cᵀg go through one 2nd-order Butterworth, and the derivative
-  is taken of the filtered momentum. q̇ is the SMO's velocity, unbiased through the disturbance.
-  At rest the SMO's sign() turns every count of encoder noise into ±α of injection, while this
-  residual carries that noise only through G(q)'s gentle slope and a filtered momentum: it is an
-  order of magnitude smoother for the same data (see bench/accuracy.py). The momentum term
-  matters: the arm creeps towards its final pose for a second or more, and M·q̈ of that creep
-  is several percent of the payload's torque.
+  where X₁ is what one kilogram at the grasp point adds to X (Pinocchio, on the arm with and
+  without a unit payload), so y holds the payload's inertia as well as its weight and the
+  estimate stays valid while the arm moves. Every term goes through one 2nd-order Butterworth and
+  the derivatives are taken of the filtered momenta. q̇ is the least-squares slope of the
+  measured positions over a short window, so q and u are taken from that window's centre.
+  Why not the SMO: at rest its sign() turns every count of encoder noise into ±α of injection,
+  while this residual carries that noise only through G(q)'s gentle slope and a filtered
+  momentum; it is an order of magnitude smoother on the same data (bench/accuracy.py), and it
+  has no velocity bias (see WindowedSlope).
 """
 
 from __future__ import annotations
@@ -39,17 +42,19 @@ from services.estimator.lowpass import ButterworthLowpass, WindowedSlope
 from services.estimator.mass import (
     GraspPoint,
     RecursiveMassLeastSquares,
-    WristPitchGeometry,
     least_squares_mass,
     paper_mass,
     select_paper_joint,
     wrist_pitch_geometry,
 )
 from services.estimator.smo import SMOConfig, SuperTwistingObserver
+from shared.payload import Payload
 from shared.robot_model import RobotModel
 
-Method = Literal["hybrid", "smo", "paper"]
-METHODS: tuple[str, ...] = ("hybrid", "smo", "paper")
+Method = Literal["lsq", "smo", "paper"]
+METHODS: tuple[str, ...] = ("lsq", "smo", "paper")
+Estimate = tuple[np.ndarray, float | None, float, str]
+"""(τ_o (n,) N·m, mass kg or None, σ kg, reason)."""
 
 
 class EstimatorConfig(BaseModel):
@@ -57,34 +62,40 @@ class EstimatorConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    method: Method = Field(default="hybrid", description="Mass estimation method.")
+    method: Method = Field(default="lsq", description="Mass estimation method.")
     smo: SMOConfig = Field(default_factory=SMOConfig, description="Super-twisting observer.")
     ekf: EKFConfig = Field(default_factory=EKFConfig, description="Extended Kalman filter.")
-    filter_cutoff_hz: float = Field(
-        default=1.0, gt=0, le=100, description="Butterworth cutoff on the SMO injection, Hz."
+    payload_compensation: bool = Field(
+        default=True,
+        description="lsq/smo: the EKF's model adds the confident payload's weight m̂·J_cᵀg to u, and the "
+        "controller holds it. The paper (method paper) does neither, and carries the steady bias it reports.",
     )
-    filter_order: int = Field(default=4, ge=1, le=10, description="Butterworth order.")
-    speed_gate: float = Field(
-        default=0.5, gt=0, le=100, description="paper: no estimate while ‖q̂̇‖₂ exceeds this, rad/s."
+    filter_cutoff_hz: float = Field(default=1.0, gt=0, le=100, description="Butterworth cutoff on the SMO injection, Hz.")
+    filter_order: int = Field(default=4, ge=1, le=10, description="Butterworth order (SMO injection).")
+    speed_gate: float = Field(default=0.5, gt=0, le=100, description="paper: no estimate while ‖q̂̇‖₂ exceeds this, rad/s.")
+    theta_threshold: float = Field(
+        default=0.2, ge=0, le=1.5, description="paper: no estimate while θ is within this of hanging or upright, rad."
     )
     velocity_window_s: float = Field(
         default=0.252, gt=0, le=10,
-        description="q̂̇ for gating and stillness: slope of the measured positions over this window, s.",
-    )
-    theta_threshold: float = Field(
-        default=0.2, ge=0, le=1.5, description="paper: no estimate while θ is within this of hanging/upright, rad."
+        description="q̂̇ for lsq, gating and stillness: slope of the measured positions over this window, s.",
     )
     still_speed: float = Field(
-        default=0.02, gt=0, le=10, description="hybrid: the arm is still while every |q̂̇| is below this, rad/s."
+        default=0.02, gt=0, le=10, description="The arm becomes still once every |q̂̇| is below this, rad/s."
     )
-    static_memory_s: float = Field(
-        default=2.0, gt=0, le=3600, description="hybrid: forgetting time constant of the still-arm RLS, s."
+    moving_speed: float = Field(
+        default=0.05, gt=0, le=10,
+        description="A still arm moves again once any |q̂̇| exceeds this, rad/s (hysteresis against dither).",
     )
-    static_cutoff_hz: float = Field(
-        default=2.0, gt=0, le=100, description="hybrid: cutoff of the still-arm residual's Butterworth, Hz."
+    lsq_cutoff_hz: float = Field(default=2.0, gt=0, le=100, description="lsq: Butterworth cutoff on the residual, Hz.")
+    lsq_memory_s: float = Field(default=2.0, gt=0, le=3600, description="lsq: forgetting time constant of the RLS, s.")
+    lsq_min_samples: int = Field(default=25, ge=1, le=100_000, description="lsq: samples before a first estimate.")
+    max_relative_std: float = Field(
+        default=0.05, gt=0, le=10,
+        description="lsq/smo: publish a mass only once its σ is within this fraction of it (or std_floor_kg).",
     )
-    static_min_samples: int = Field(
-        default=25, ge=1, le=100_000, description="hybrid: still samples before the RLS replaces the SMO."
+    std_floor_kg: float = Field(
+        default=0.005, ge=0, le=10, description="lsq/smo: σ always good enough to publish, kg (light objects)."
     )
     min_lever_m: float = Field(
         default=0.03, gt=0, le=10,
@@ -103,8 +114,12 @@ class EstimatorTick:
         tau_o: the method's disturbance torque estimate (n,), N·m.
         mass_kg: mass estimate, kg, or None while the method cannot estimate.
         std_kg: its standard deviation, kg (inf when unknown).
-        reason: why the estimate is what it is: ``still``, ``moving``, ``settling``, ``speed_gate``,
-            ``ill_conditioned`` or ``theta_threshold``.
+        reason: why the estimate is what it is: ``still`` or ``moving`` (valid), ``settling`` (not
+            enough data yet), ``uncertain`` (σ too large to publish), ``ill_conditioned`` (the
+            object's weight hardly loads the joints), ``speed_gate`` or ``theta_threshold`` (paper).
+        confident_mass_kg: the last estimate taken with the arm still whose σ was within 20% of it
+            (0 before any), kg: what the EKF's model and the controller's gravity compensation
+            assume the arm carries.
     """
 
     stamp_s: float
@@ -116,6 +131,7 @@ class EstimatorTick:
     mass_kg: float | None
     std_kg: float
     reason: str
+    confident_mass_kg: float = 0.0
 
 
 class MassEstimator:
@@ -152,33 +168,42 @@ class MassEstimator:
         rate = 1.0 / sample_period_s
         self.injection_filter = ButterworthLowpass(config.filter_cutoff_hz, rate, n, config.filter_order)
         self.regressor_filter = ButterworthLowpass(config.filter_cutoff_hz, rate, n, config.filter_order)
-        # q̂̇ for gating and stillness. Not the EKF's: its model lacks the payload,
-        # so its velocity carries a steady bias of about 2ζφ/ω while the arm holds one (the paper
-        # notes the EKF's "big error"), tenths of a rad/s here. Nor the SMO's, whose noise at rest
-        # (see WindowedSlope) is the size of the stillness threshold itself.
-        self.velocity_filter = WindowedSlope(max(2, round(config.velocity_window_s * rate)), sample_period_s, n)
+        # q̂̇ for lsq, gating and stillness. Not the EKF's: its model lacks the payload, so its
+        # velocity carries a steady bias of about 2ζφ/ω while the arm holds one (the paper notes
+        # the EKF's "big error"). Nor the SMO's: in the noise-limited regime it is biased too (to
+        # make mean(α·sign e) = φ the error distribution shifts, and mean(λ|e|^½ sign e) ≠ 0
+        # follows), and its noise at rest is the size of the stillness threshold.
+        window = max(3, round(config.velocity_window_s * rate) // 2 * 2 + 1)
+        self.velocity_filter = WindowedSlope(window, sample_period_s, n)
         self.velocity = np.zeros(n)
-        self.static_rls = RecursiveMassLeastSquares(sample_period_s, config.static_memory_s)
-        self.static_filter = ButterworthLowpass(config.static_cutoff_hz, rate, 3 * n, order=2)
-        self._momentum_prev = np.zeros(n)
-        self._delay: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.velocity_filter.weights.size // 2 + 1)
+        self._window_centre: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=window // 2 + 1)
+        self.rls = RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s)
+        self.residual_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 4 * n, order=2)
+        self.unit_payload_robot = robot.with_payload(Payload(mass_kg=1.0, frame=grasp.frame, com_offset=grasp.offset))
+        self._momenta_prev = np.zeros(2 * n)
         self.paper_joint = select_paper_joint(robot, reference_pose, grasp) if config.method == "paper" else None
         self.min_regressor = float(np.linalg.norm(robot.gravity)) * config.min_lever_m
-        self._tau_prev = np.zeros(n)
+        self._fault_torque = np.zeros(n)
+        self._fault_mass = 0.0
+        self._still = False
 
     def reset(self, sample: JointSample) -> EstimatorTick:
         """Start from a first sample, with the arm assumed at rest."""
+        n = self.robot.n
         self.smo.reset(sample.q)
         self.ekf.reset(sample.q)
         self.injection_filter.reset()
         self.regressor_filter.reset()
         self.velocity_filter.reset()
-        self.velocity = np.zeros(self.robot.n)
-        self.static_rls.reset()
-        n = self.robot.n
-        regressor = self.robot.payload_gravity_regressor(sample.q, self.grasp.frame, self.grasp.offset)
-        self.static_filter.reset(np.concatenate([np.zeros(2 * n), regressor]))
-        self._momentum_prev = np.zeros(n)
+        self.velocity = np.zeros(n)
+        self._window_centre.clear()
+        self.rls.reset()
+        residual, _ = self._momentum_terms(sample.q, np.zeros(n), np.zeros(n))
+        self.residual_filter.reset(np.concatenate([residual, np.zeros(2 * n)]))
+        self._momenta_prev = np.zeros(2 * n)
+        self._fault_torque = np.zeros(n)
+        self._fault_mass = 0.0
+        self._still = False
         return EstimatorTick(
             sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), sample.q.copy(), np.zeros(n), np.zeros(n),
             None, math.inf, "settling",
@@ -186,76 +211,108 @@ class MassEstimator:
 
     def update(self, sample: JointSample) -> EstimatorTick:
         tau = sample.tau_applied
-        self.ekf.predict(tau)
+        # The payload estimated so far stands in for the real one over this sample.
+        self.ekf.predict(tau + self._fault_torque)
         self.ekf.update(sample.q)
         self.smo.update(sample.q, tau, self.h)
         self.velocity = self.velocity_filter(sample.q)
-        q = sample.q
+        self._update_stillness()
         method = self.config.method
         if method == "paper":
-            tau_o, mass, std, reason = self._paper(q)
+            tau_o, mass, std, reason = self._paper(sample.q)
+        elif method == "smo":
+            tau_o, mass, std, reason = self._smo_least_squares(sample.q)
         else:
-            tau_o, mass, std, reason = self._least_squares(q)
-            if method == "hybrid":
-                tau_o, mass, std, reason = self._hybrid(q, tau, tau_o, mass, std, reason)
+            tau_o, mass, std, reason = self._momentum_least_squares(sample.q, tau)
+        if method != "paper":
+            if self.config.payload_compensation:
+                self._update_fault_torque(mass, std, reason)
+            if mass is not None and std > max(self.config.max_relative_std * abs(mass), self.config.std_floor_kg):
+                mass, reason = None, "uncertain"
         return EstimatorTick(
             sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), self.smo.q_hat.copy(), self.smo.v_hat.copy(),
-            tau_o, mass, std, reason,
+            tau_o, mass, std, reason, self._fault_mass,
         )
 
-    def _paper(self, q: np.ndarray) -> tuple[np.ndarray, float | None, float, str]:
+    def _paper(self, q: np.ndarray) -> Estimate:
         phi = self.injection_filter(self.smo.z2)
         tau_o = self.robot.mass_matrix(q) @ phi
         if float(np.linalg.norm(self.velocity)) > self.config.speed_gate:
             return tau_o, None, math.inf, "speed_gate"
         assert self.paper_joint is not None
-        geometry: WristPitchGeometry = wrist_pitch_geometry(self.robot, q, self.paper_joint, self.grasp)
+        geometry = wrist_pitch_geometry(self.robot, q, self.paper_joint, self.grasp)
         theta = abs(geometry.theta_rad)
         if min(theta, math.pi - theta) < self.config.theta_threshold or geometry.lever_m < self.config.min_lever_m:
             return tau_o, None, math.inf, "theta_threshold"
-        return tau_o, paper_mass(float(tau_o[self.paper_joint]), geometry), math.inf, "still"
+        return tau_o, paper_mass(float(tau_o[self.paper_joint]), geometry), math.inf, self._motion_reason()
 
-    def _least_squares(self, q: np.ndarray) -> tuple[np.ndarray, float | None, float, str]:
+    def _smo_least_squares(self, q: np.ndarray) -> Estimate:
         smo = self.smo
-        acceleration = smo.f + smo.z2
-        point_acc = self.robot.point_acceleration(q, smo.v_hat, acceleration, self.grasp.frame, self.grasp.offset)
+        point_acc = self.robot.point_acceleration(q, smo.v_hat, smo.f + smo.z2, self.grasp.frame, self.grasp.offset)
         jacobian = self.robot.point_jacobian(q, self.grasp.frame, self.grasp.offset)
         regressor = self.regressor_filter(jacobian.T @ (self.robot.gravity - point_acc))
         tau_o = self.injection_filter(self.robot.mass_matrix(q) @ smo.z2)
         if float(np.linalg.norm(regressor)) < self.min_regressor:
             return tau_o, None, math.inf, "ill_conditioned"
         fit = least_squares_mass(tau_o, regressor)
-        reason = "still" if self._is_still() else "moving"
-        return tau_o, fit.mass_kg, fit.std_kg, reason
+        return tau_o, fit.mass_kg, fit.std_kg, self._motion_reason()
 
-    def _hybrid(
-        self, q: np.ndarray, tau: np.ndarray, tau_o: np.ndarray, mass: float | None, std: float, reason: str
-    ) -> tuple[np.ndarray, float | None, float, str]:
+    def _momentum_terms(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unfiltered (residual part, regressor part) (2n,) each, and the momenta go alongside."""
+        robot, unit = self.robot, self.unit_payload_robot
+        gravity = robot.gravity_torque(q)
+        unit_gravity = unit.gravity_torque(q) - gravity
+        if np.any(v):
+            coriolis = robot.coriolis_matrix(q, v)
+            unit_coriolis = unit.coriolis_matrix(q, v) - coriolis
+            static = gravity + robot.damping * v - coriolis.T @ v - tau
+            unit_static = unit_gravity - unit_coriolis.T @ v
+        else:
+            static, unit_static = gravity - tau, unit_gravity
+        mass_matrix = robot.mass_matrix(q)
+        momenta = np.concatenate([mass_matrix @ v, (unit.mass_matrix(q) - mass_matrix) @ v])
+        return np.concatenate([static, unit_static]), momenta
+
+    def _momentum_least_squares(self, q: np.ndarray, tau: np.ndarray) -> Estimate:
         n = self.robot.n
         # The window's slope is the velocity at its centre: pair it with that sample's q and τ.
-        self._delay.append((q, tau))
-        q, tau = self._delay[0]
-        v = self.velocity
-        filtered = self.static_filter(
-            np.concatenate([
-                self.robot.gravity_torque(q) + self.robot.damping * v - tau,
-                self.robot.mass_matrix(q) @ v,
-                self.robot.payload_gravity_regressor(q, self.grasp.frame, self.grasp.offset),
-            ])
-        )
-        momentum = filtered[n : 2 * n]
-        static_tau_o = filtered[:n] + (momentum - self._momentum_prev) / self.h
-        self._momentum_prev = momentum
-        regressor = filtered[2 * n :]
-        if not self._is_still():
-            self.static_rls.reset()
-            return tau_o, mass, std, reason
-        self.static_rls.update(static_tau_o, regressor)
-        if float(np.linalg.norm(regressor)) < self.min_regressor:
-            return static_tau_o, None, math.inf, "ill_conditioned"
-        if self.static_rls.count < self.config.static_min_samples:
-            return tau_o, mass, std, "settling" if mass is not None else reason
-        return static_tau_o, self.static_rls.mass_kg, self.static_rls.std_kg, "still"
+        self._window_centre.append((q, tau))
+        q_centre, tau_centre = self._window_centre[0]
+        static, momenta = self._momentum_terms(q_centre, self.velocity, tau_centre)
+        filtered = self.residual_filter(np.concatenate([static, momenta]))
+        momenta_rate = (filtered[2 * n :] - self._momenta_prev) / self.h
+        self._momenta_prev = filtered[2 * n :]
+        tau_o = filtered[:n] + momenta_rate[:n]
+        regressor = -(filtered[n : 2 * n] + momenta_rate[n:])
+        if self.velocity_filter.count < self.velocity_filter.weights.size:
+            return tau_o, None, math.inf, "settling"
+        self.rls.update(tau_o, regressor)
+        if self.rls.mean_regressor_norm < self.min_regressor:
+            return tau_o, None, math.inf, "ill_conditioned"
+        if self.rls.count < self.config.lsq_min_samples:
+            return tau_o, None, math.inf, "settling"
+        return tau_o, self.rls.mass_kg, self.rls.std_kg, self._motion_reason()
 
-    def _is_still(self) -> bool:
-        return float(np.max(np.abs(self.velocity))) < self.config.still_speed
+    def _update_fault_torque(self, mass: float | None, std: float, reason: str) -> None:
+        """Hold the last confident still-arm mass and give the EKF its weight at the EKF's own pose.
+
+        The model-based m̂·J_cᵀg rather than a τ_o itself: the SMO's carries the sign() noise
+        (±α·M per sample before filtering), which the EKF would pass on to the controller.
+        Estimates taken in motion are left out for the same reason: on a light arm with soft
+        gains, a few grams of error in the held mass move the wrist by tenths of a radian, which
+        the next estimate sees, and the loop wanders.
+        """
+        if reason == "still" and mass is not None and mass >= 0.0 and std <= 0.2 * mass:
+            self._fault_mass = mass
+        if self._fault_mass > 0.0:
+            self._fault_torque = self._fault_mass * self.robot.payload_gravity_regressor(
+                self.ekf.q, self.grasp.frame, self.grasp.offset
+            )
+
+    def _motion_reason(self) -> str:
+        return "still" if self._still else "moving"
+
+    def _update_stillness(self) -> None:
+        speed = float(np.max(np.abs(self.velocity)))
+        threshold = self.config.moving_speed if self._still else self.config.still_speed
+        self._still = speed <= threshold

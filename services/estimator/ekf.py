@@ -18,15 +18,33 @@ from shared.robot_model import RobotModel
 
 
 class EKFConfig(BaseModel):
-    """EKF noise settings (the paper: Q = 0.003·I₁₄, R = 0.001·I₇)."""
+    """EKF noise settings.
+
+    The paper used Q = 0.003·I₁₄ and R = 0.001·I₇ (set all three fields to get them). The defaults
+    differ for reasons that matter on a real arm:
+
+    * R is the encoder's actual variance, rounded up: ±2 counts of uniform integer noise at 4096
+      counts/rev is 2 counts² ≈ 4.7e-6 rad², plus 0.2e-6 of quantization. The paper's 1e-3 rad²
+      (a 30 mrad σ) makes the filter an order of magnitude slower than the arm it observes.
+    * Q goes on the velocities, where the unmodelled accelerations (the payload, above all) enter;
+      Q on the positions makes the filter explain a steady disturbance by position noise, and the
+      velocity then carries a bias of the order of the disturbance itself (measured on the Katana:
+      10-30 rad/s with Q equal on both halves).
+    * 0.3 (rad/s)²/s puts the filter's bandwidth, (Q/(R·h))^¼ ≈ 50 rad/s at 250 Hz, well above the
+      PD+ loop's ≈ 4-10 rad/s, so the loop is not destabilised by the filter's lag.
+    """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    process_noise: float = Field(
-        default=0.003, gt=0, le=1e6,
-        description="Q: continuous-time process noise intensity on each state, (rad or rad/s)²/s.",
+    position_process_noise: float = Field(
+        default=1e-6, gt=0, le=1e6,
+        description="Q on the position states: continuous-time intensity, rad²/s.",
     )
-    measurement_noise: float = Field(default=0.001, gt=0, le=1e3, description="R: position variance, rad².")
+    velocity_process_noise: float = Field(
+        default=0.3, gt=0, le=1e6,
+        description="Q on the velocity states: continuous-time intensity, (rad/s)²/s.",
+    )
+    measurement_noise: float = Field(default=1e-5, gt=0, le=1e3, description="R: position variance, rad².")
     initial_velocity_variance: float = Field(default=0.01, gt=0, le=1e6, description="P₀ on q̇, (rad/s)².")
 
 
@@ -51,7 +69,7 @@ class ExtendedKalmanFilter:
         self.n = n
         self.h = h
         # The paper's Q is a rate (its EKF is continuous-time); one sample integrates it over h.
-        self.Q = np.eye(2 * n) * config.process_noise * h
+        self.Q = np.diag(np.repeat([config.position_process_noise, config.velocity_process_noise], n)) * h
         self.R = np.eye(n) * config.measurement_noise
         self._p0_velocity = config.initial_velocity_variance
         self.x = np.zeros(2 * n)

@@ -125,10 +125,17 @@ class RecursiveMassLeastSquares:
         self._rho_num = 0.0
         self._rho_den = 0.0
         self._last_residual: np.ndarray | None = None
+        self._joints = 0
 
     @property
     def mass_kg(self) -> float:
         return self._sy_tau / self._syy if self._syy > 0 else math.nan
+
+    @property
+    def mean_regressor_norm(self) -> float:
+        """RMS of ‖y‖ over the (weighted) samples: how well the data pins the mass down, N·m/kg."""
+        samples = self._weight / self._joints if self._joints else 0.0
+        return math.sqrt(self._syy / samples) if samples > 0 else 0.0
 
     def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
         lam = self.forget
@@ -136,6 +143,7 @@ class RecursiveMassLeastSquares:
         self._sy_tau = lam * self._sy_tau + float(regressor @ tau_o)
         self._stau_tau = lam * self._stau_tau + float(tau_o @ tau_o)
         self._weight = lam * self._weight + len(tau_o)
+        self._joints = len(tau_o)
         residual = tau_o - self.mass_kg * regressor
         if self._last_residual is not None:
             self._rho_num = lam * self._rho_num + float(residual @ self._last_residual)

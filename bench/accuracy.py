@@ -1,0 +1,187 @@
+"""The accuracy table: final mass estimate, its error, and how fast it gets there, per method and case.
+
+What it measures: one ``deploy.simulate.run`` (``--duration`` s, default 20) per case x method x
+seed, with ``SimulationConfig(robot, mass_kg, com_offset, param_error, estimator={"method": m},
+seed=s)``. The cases:
+
+* ``justina m=...``: Justina with 0.1, 0.25 and 0.5 kg at the profile's grasp point.
+* ``justina perr=...``: 0.25 kg with the estimator's link masses and inertias off by -20% / +20%.
+* ``justina l=...``: 0.25 kg whose true CoM sits l = 0.18, 0.21, 0.24 m from joint 6 (the profile's
+  grasp point, which the estimator keeps assuming, is 0.205 m from it along the grasp frame's x:
+  com_offset = (0.075 + l - 0.205, 0, 0)). A point-mass estimate that is right about the torque but
+  wrong about the lever reads m*l/0.205, i.e. about -12%, +2.4% and +17%: those rows measure how the
+  method behaves under a CoM error, not a defect.
+* ``katana m=...``: Katana with 0.1 and 0.2 kg at its grasp point.
+
+Columns (from ``deploy.simulate.summarize``; with ``--seeds N`` every number is the mean over seeds):
+
+* ``true kg``, ``est kg``: true mass and the last valid estimate; ``err %`` its signed error,
+  ``|err| %`` the mean absolute error (equal to |err %| with one seed).
+* ``std kg``: the estimator's own standard deviation of its last estimate (``-``: the method gives
+  none, as ``paper``).
+* ``stop s``: when the arm came to rest (true joint speeds, 0.2 s average, below 0.01 rad/s for the
+  rest of the run); ``-``: it never did.
+* ``settle s``: time after ``stop s`` until the estimate stays within +-2% of the true mass;
+  ``-``: not within the run (with several seeds, ``k/N`` tells how many settled; the time is the
+  mean over those).
+* ``in band s``: time in the run from which the estimate stays within +-2% to the end, counted
+  from t = 0 (the arm starts moving at ``hold_before_s``, 0.5 s by default, for ~2 s); unlike
+  ``settle s`` it does not wait for the arm to stop. ``-``: never (or, with seeds, not in every run).
+* ``over %``: overshoot, the largest estimate above the true mass, in percent of it.
+
+The last line compares the default case (Justina, 0.25 kg) with the authors' run: ~50% overshoot
+and ~5 s to settle (their plot: ../shared/reference/justina_mass_estimation.png from the project).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _common import Column, emit, parallel_map, report_warnings, run_quietly
+
+from deploy.simulate import SETTLE_BAND, SimulationConfig
+from services.estimator.core import METHODS
+
+JUSTINA_GRASP_L = 0.205
+"""m: the profile's grasp point from Justina's joint 6 axis, along the grasp frame's x."""
+JUSTINA_GRASP_X = 0.075
+"""m: that point's x in the grasp frame (the profile's grasp_offset)."""
+REFERENCE_PLOT = Path(__file__).resolve().parents[2] / "shared" / "reference" / "justina_mass_estimation.png"
+AUTHORS = {"overshoot_pct": 50.0, "settle_time_s": 5.0}
+
+COLUMNS = [
+    Column("case", "case"),
+    Column("method", "method"),
+    Column("true_mass_kg", "true kg", ".3f"),
+    Column("estimated_mass_kg", "est kg", ".4f"),
+    Column("error_pct", "err %", "+.2f"),
+    Column("abs_error_pct", "|err| %", ".2f"),
+    Column("std_kg", "std kg", ".4f"),
+    Column("stop_time_s", "stop s", ".2f"),
+    Column("settle_cell", "settle s"),
+    Column("settled_at_s", "in band s", ".2f"),
+    Column("overshoot_pct", "over %", ".1f"),
+]
+
+
+def cases() -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = [
+        {"case": f"justina m={m:g}", "robot": "justina", "mass_kg": m} for m in (0.1, 0.25, 0.5)
+    ]
+    out += [
+        {"case": f"justina perr={e:+g}", "robot": "justina", "mass_kg": 0.25, "param_error": e} for e in (-0.2, 0.2)
+    ]
+    out += [
+        {
+            "case": f"justina l={lever:g}", "robot": "justina", "mass_kg": 0.25,
+            "com_offset": (round(JUSTINA_GRASP_X + lever - JUSTINA_GRASP_L, 6), 0.0, 0.0),
+        }
+        for lever in (0.18, 0.21, 0.24)
+    ]
+    out += [{"case": f"katana m={m:g}", "robot": "katana", "mass_kg": m} for m in (0.1, 0.2)]
+    return out
+
+
+def run_one(job: tuple[dict[str, Any], str, int, float]) -> dict[str, Any]:
+    case, method, seed, duration = job
+    config = SimulationConfig(
+        robot=case["robot"], mass_kg=case["mass_kg"], com_offset=case.get("com_offset"),
+        param_error=case.get("param_error", 0.0), estimator={"method": method}, duration_s=duration, seed=seed,
+    )
+    result, warnings = run_quietly(config)
+    t, mass = np.asarray(result.trace.t), np.asarray(result.trace.mass)
+    inside = np.isfinite(mass) & (np.abs(mass - case["mass_kg"]) <= SETTLE_BAND * case["mass_kg"])
+    outside = np.nonzero(~inside)[0]
+    settled_at = float(t[0]) if outside.size == 0 else float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else None
+    return {
+        **result.summary, "settled_at_s": settled_at, "warnings": warnings,
+        "motion_start_s": float(getattr(config, "hold_before_s", 0.0)),
+    }
+
+
+def _mean(values: list[Any]) -> float | None:
+    finite = [float(v) for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(finite)) if finite and len(finite) == len(values) else None
+
+
+def aggregate(case: dict[str, Any], method: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    settles = [r["settle_time_s"] for r in runs if r["settle_time_s"] is not None]
+    settle = float(np.mean(settles)) if settles else None
+    n = len(runs)
+    cell = "-" if settle is None else f"{settle:.2f}"
+    if settles and len(settles) < n:
+        cell += f" ({len(settles)}/{n})"
+    errors = [r["error_pct"] for r in runs]
+    return {
+        "case": case["case"], "method": method, "robot": case["robot"], "com_offset": case.get("com_offset"),
+        "param_error": case.get("param_error", 0.0), "seeds": n,
+        "true_mass_kg": case["mass_kg"],
+        "estimated_mass_kg": _mean([r["estimated_mass_kg"] for r in runs]),
+        "error_pct": _mean(errors),
+        "abs_error_pct": _mean([None if e is None else abs(e) for e in errors]),
+        "std_kg": _mean([r["std_kg"] for r in runs]),
+        "stop_time_s": _mean([r["stop_time_s"] for r in runs]),
+        "settle_time_s": settle, "settled_runs": len(settles), "settle_cell": cell,
+        "settled_at_s": _mean([r["settled_at_s"] for r in runs]),
+        "motion_start_s": runs[0]["motion_start_s"], "motion_duration_s": runs[0].get("trajectory_duration_s"),
+        "overshoot_pct": _mean([r["overshoot_pct"] for r in runs]),
+        "final_reason": sorted({str(r["final_reason"]) for r in runs}),
+        "warnings": sorted({w for r in runs for w in r["warnings"]}),
+    }
+
+
+def comparison(rows: list[dict[str, Any]]) -> str:
+    where = REFERENCE_PLOT if REFERENCE_PLOT.is_file() else f"{REFERENCE_PLOT} (not found)"
+    parts = []
+    for row in rows:
+        if row["case"] != "justina m=0.25":
+            continue
+        over = "-" if row["overshoot_pct"] is None else f"{row['overshoot_pct']:.0f}%"
+        settle = "never" if row["settle_time_s"] is None else f"{row['settle_time_s']:.1f} s after stop"
+        stop = "never stops" if row["stop_time_s"] is None else f"stop at {row['stop_time_s']:.1f} s"
+        band = "never" if row["settled_at_s"] is None else f"{row['settled_at_s']:.1f} s"
+        parts.append(f"{row['method']}: overshoot {over}, {stop}, settles {settle}, in +-2% from {band}")
+        motion = (row["motion_start_s"], row["motion_duration_s"])
+    moving = "" if not parts else f" (motion {motion[0]:g} s to {motion[0] + (motion[1] or 0):g} s)"
+    return (
+        f"Authors' Justina run ({where}): overshoot ~{AUTHORS['overshoot_pct']:.0f}%, settles in "
+        f"~{AUTHORS['settle_time_s']:.0f} s.\nHere, justina m=0.25{moving}: " + "; ".join(parts) + "."
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--seeds", type=int, default=1, help="noise seeds 0..N-1 per row, averaged (default 1)")
+    parser.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2; 1 = in process)")
+    parser.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
+    parser.add_argument("--cases", nargs="+", default=None, help="only cases whose name starts with one of these")
+    parser.add_argument("--json", action="store_true", help="print a JSON list of rows instead of a table")
+    args = parser.parse_args()
+
+    selected = [c for c in cases() if args.cases is None or any(c["case"].startswith(p) for p in args.cases)]
+    jobs = [(c, m, s, args.duration) for c in selected for m in args.methods for s in range(args.seeds)]
+    t0 = time.perf_counter()
+    summaries = parallel_map(run_one, jobs, args.jobs)
+    wall = time.perf_counter() - t0
+    rows = []
+    for i, case in enumerate(selected):
+        for j, method in enumerate(args.methods):
+            start = (i * len(args.methods) + j) * args.seeds
+            rows.append(aggregate(case, method, summaries[start : start + args.seeds]))
+    title = (
+        f"Mass estimation accuracy, {args.duration:g} s runs, {args.seeds} seed(s) per row "
+        f"({len(jobs)} runs in {wall:.0f} s, {args.jobs} jobs)"
+    )
+    emit(rows, COLUMNS, args.json, title)
+    print(comparison(rows), file=sys.stderr if args.json else sys.stdout)
+    report_warnings(rows, lambda r: f"{r['case']} {r['method']}")
+
+
+if __name__ == "__main__":
+    main()
