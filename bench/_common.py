@@ -1,4 +1,4 @@
-"""Helpers shared by the bench scripts: fixed-width tables, ``--json`` output, the experiment's pieces.
+"""Helpers shared by the bench scripts: fixed-width tables, ``--json`` output, timing patches, runs.
 
 Not a benchmark itself. The scripts import it as a sibling module (``python bench/<name>.py`` puts
 ``bench/`` first on ``sys.path``).

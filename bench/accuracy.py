@@ -1,8 +1,9 @@
 """The accuracy table: final mass estimate, its error, and how fast it gets there, per method and case.
 
 What it measures: one ``deploy.simulate.run`` (``--duration`` s, default 20) per case x method x
-seed, with ``SimulationConfig(robot, mass_kg, com_offset, param_error, estimator={"method": m},
-seed=s)``. The cases:
+seed (methods: ``services.estimator.core.METHODS``, i.e. the default residual method - ``hybrid``,
+or ``lsq`` in later versions - ``smo`` and ``paper``), with ``SimulationConfig(robot, mass_kg,
+com_offset, param_error, estimator={"method": m}, seed=s)``. The cases:
 
 * ``justina m=...``: Justina with 0.1, 0.25 and 0.5 kg at the profile's grasp point.
 * ``justina perr=...``: 0.25 kg with the estimator's link masses and inertias off by -20% / +20%.
@@ -135,7 +136,7 @@ def aggregate(case: dict[str, Any], method: str, runs: list[dict[str, Any]]) -> 
     }
 
 
-def comparison(rows: list[dict[str, Any]]) -> str:
+def comparison(rows: list[dict[str, Any]]) -> str | None:
     where = REFERENCE_PLOT if REFERENCE_PLOT.is_file() else f"{REFERENCE_PLOT} (not found)"
     parts = []
     for row in rows:
@@ -147,7 +148,9 @@ def comparison(rows: list[dict[str, Any]]) -> str:
         band = "never" if row["settled_at_s"] is None else f"{row['settled_at_s']:.1f} s"
         parts.append(f"{row['method']}: overshoot {over}, {stop}, settles {settle}, in +-2% from {band}")
         motion = (row["motion_start_s"], row["motion_duration_s"])
-    moving = "" if not parts else f" (motion {motion[0]:g} s to {motion[0] + (motion[1] or 0):g} s)"
+    if not parts:
+        return None
+    moving = f" (motion {motion[0]:g} s to {motion[0] + (motion[1] or 0):g} s)"
     return (
         f"Authors' Justina run ({where}): overshoot ~{AUTHORS['overshoot_pct']:.0f}%, settles in "
         f"~{AUTHORS['settle_time_s']:.0f} s.\nHere, justina m=0.25{moving}: " + "; ".join(parts) + "."
@@ -179,7 +182,9 @@ def main() -> None:
         f"({len(jobs)} runs in {wall:.0f} s, {args.jobs} jobs)"
     )
     emit(rows, COLUMNS, args.json, title)
-    print(comparison(rows), file=sys.stderr if args.json else sys.stdout)
+    line = comparison(rows)
+    if line is not None:
+        print(line, file=sys.stderr if args.json else sys.stdout)
     report_warnings(rows, lambda r: f"{r['case']} {r['method']}")
 
 

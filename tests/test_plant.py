@@ -30,13 +30,13 @@ def test_actuator_clamps_quantizes_and_flags():
     command = np.array([0.3333, -5.0, 6.0, 0.5000001])
     tau, clamped = actuator.apply(command)
     np.testing.assert_array_equal(clamped, [False, True, False, True])
-    # Clamped joints end exactly at ±limit (limit is a whole number of steps).
+    # A signed register: −limit is level −32, +limit is out of reach (level 31 is the top).
     assert tau[1] == pytest.approx(-2.0, abs=1e-15)
-    assert tau[3] == pytest.approx(0.5, abs=1e-15)
+    assert tau[3] == pytest.approx(0.5 * 31 / 32, abs=1e-15)
     # Every output is an integer number of steps, within half a step of the clamped command.
     levels = tau / step
     np.testing.assert_allclose(levels, np.round(levels), atol=1e-9)
-    np.testing.assert_array_less(np.abs(tau - np.clip(command, -limit, limit)), step / 2 + 1e-12)
+    np.testing.assert_array_less(np.abs(tau - np.clip(command, -limit, limit)), step + 1e-12)
     assert np.all(np.abs(tau) <= limit + 1e-12)
     # Hand check of one value: 0.3333 / (2/64) = 10.67 → 11 levels.
     assert tau[0] == pytest.approx(11 * 2.0 / 64)
@@ -51,7 +51,7 @@ def test_actuator_random_commands_stay_on_grid():
         command = rng.uniform(-1.5, 1.5, size=3) * limit
         tau, clamped = actuator.apply(command)
         np.testing.assert_array_equal(clamped, np.abs(command) > limit)
-        expected = np.round(np.clip(command, -limit, limit) / step) * step
+        expected = np.clip(np.round(np.clip(command, -limit, limit) / step), -512, 511) * step
         np.testing.assert_allclose(tau, expected, atol=1e-12)
 
 
@@ -189,7 +189,7 @@ def test_sample_reports_quantized_command_and_clamping(justina):
     for k in range(1, 6):
         command = rng.uniform(-1.2, 1.2, size=7) * limit
         sample = arm.step(command)
-        expected = np.round(np.clip(command, -limit, limit) / step) * step
+        expected = np.clip(np.round(np.clip(command, -limit, limit) / step), -512, 511) * step
         np.testing.assert_allclose(sample.tau_applied, expected, atol=1e-12)
         np.testing.assert_array_equal(sample.clamped, np.abs(command) > limit)
         assert sample.seq == k

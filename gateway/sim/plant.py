@@ -60,20 +60,23 @@ class JointSample:
 
 
 class TorqueActuator:
-    """Clamp to ±limit, then quantize to ``bits`` over [-limit, limit] (None: no quantization)."""
+    """Clamp to ±limit, then quantize to a signed ``bits``-bit register over ±limit (None: exact).
+
+    Like Dynamixel's Goal Current, levels run from −2^(bits−1) to 2^(bits−1) − 1, so the step is
+    limit / 2^(bits−1) and +limit itself is one step out of reach.
+    """
 
     def __init__(self, effort_limit: np.ndarray, bits: int | None) -> None:
         self.effort_limit = np.asarray(effort_limit, dtype=float)
-        self.step = None if bits is None else 2.0 * self.effort_limit / 2**bits
+        self.bits = bits
+        self.step = None if bits is None else self.effort_limit / 2 ** (bits - 1)
 
     def apply(self, command: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         clamped = np.abs(command) > self.effort_limit
         tau = np.clip(command, -self.effort_limit, self.effort_limit)
-        if self.step is not None:
-            # Dynamixel Goal Current is a signed integer: round to the nearest level, stay in range.
-            levels = np.round(tau / self.step)
-            max_level = np.floor(self.effort_limit / self.step)
-            tau = np.clip(levels, -max_level, max_level) * self.step
+        if self.step is not None and self.bits is not None:
+            top = 2 ** (self.bits - 1)
+            tau = np.clip(np.round(tau / self.step), -top, top - 1) * self.step
         return tau, clamped
 
 
@@ -131,6 +134,7 @@ class SimulatedArm:
 
     def step(self, command: np.ndarray) -> JointSample:
         """Apply ``command`` (n,) N·m for one sample period and return the next sample."""
+        command = np.asarray(command, dtype=float)
         if command.shape != (self.robot.n,) or not np.all(np.isfinite(command)):
             raise ValueError(f"torque command must be {self.robot.n} finite values, got {command}")
         tau, clamped = self.actuator.apply(command)

@@ -1,0 +1,132 @@
+"""The paper's experiment end to end, through the same entry points a user runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from concurrent.futures import ProcessPoolExecutor
+
+import pytest
+
+from deploy.cli import main
+from deploy.simulate import SimulationConfig, run, summarize
+
+
+def _summary(kwargs: dict) -> dict:
+    return run(SimulationConfig(**kwargs)).summary
+
+
+CASES = {
+    "justina_default": {},
+    "katana_0.1": {"robot": "katana", "mass_kg": 0.1},
+    "katana_0.2": {"robot": "katana", "mass_kg": 0.2},
+    "justina_paper": {"estimator": {"method": "paper"}},
+    "justina_under": {"param_error": -0.2},
+    "justina_over": {"param_error": 0.2},
+}
+
+
+@pytest.fixture(scope="module")
+def summaries() -> dict[str, dict]:
+    with ProcessPoolExecutor(2) as pool:
+        return dict(zip(CASES, pool.map(_summary, CASES.values()), strict=True))
+
+
+@pytest.mark.parametrize("case", ["justina_default", "katana_0.1", "katana_0.2"])
+def test_default_method_meets_the_goals(summaries, case):
+    s = summaries[case]
+    assert s["method"] == "lsq"
+    assert abs(s["error_pct"]) <= 1.0
+    assert s["stop_time_s"] is not None
+    assert s["settle_time_s"] is not None and s["settle_time_s"] <= 1.0
+    assert s["overshoot_pct"] <= 10.0
+
+
+def test_paper_method_reproduces_the_paper(summaries):
+    s = summaries["justina_paper"]
+    assert s["paper_joint"] == "la_6_joint"
+    assert abs(s["error_pct"]) <= 5.0
+
+
+def test_parameter_error_biases_as_the_paper_reports(summaries):
+    assert summaries["justina_under"]["error_pct"] > 5.0
+    assert summaries["justina_over"]["error_pct"] < -5.0
+
+
+def test_cli_json_is_the_last_line_and_plot_is_written(tmp_path, capsys):
+    plot = tmp_path / "run.png"
+    code = main(["simulate", "--duration", "3", "--json", "--plot", str(plot), "--seed", "1"])
+    assert code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    summary = json.loads(lines[-1])
+    for key in ("true_mass_kg", "estimated_mass_kg", "error_pct", "stop_time_s", "settle_time_s",
+                "overshoot_pct", "method", "robot"):
+        assert key in summary
+    assert summary["robot"] == "justina" and summary["true_mass_kg"] == 0.25
+    assert plot.stat().st_size > 10_000
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["--robot", "nope"], "unknown robot 'nope'"),
+        (["--mass", "-0.1"], "--mass"),
+        (["--goal", "0", "1"], "--goal has 2 values"),
+        (["--urdf", "/nonexistent.urdf", "--base", "a", "--tip", "b"], "URDF not found"),
+        (["--robot", "katana", "--goal", "0", "0", "0", "0", "nan"], "--goal"),
+        (["--urdf", "x.urdf"], "--urdf needs --base"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_code_2(argv, named):
+    proc = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "simulate", "--duration", "0.1", *argv],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 2
+    assert named in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_cli_frame_missing_from_urdf(tmp_path):
+    from shared.profiles import ROBOTS_DIR
+
+    code = main(["simulate", "--urdf", str(ROBOTS_DIR / "katana.urdf"), "--base", "katana_base_frame",
+                 "--tip", "no_such_frame", "--duration", "0.1"])
+    assert code == 2
+
+
+def test_any_urdf_runs_with_an_automatic_profile():
+    from shared.profiles import ROBOTS_DIR
+
+    # Justina's arm as an unknown URDF: no profile, gravity along −z of its base frame.
+    s = _summary({"urdf": ROBOTS_DIR / "justina.urdf", "base_frame": "shoulders_left_link",
+                  "tip_frame": "left_arm_grip_center", "mass_kg": 0.2, "duration_s": 8.0})
+    assert s["robot"] == "justina"
+    assert s["estimated_mass_kg"] is not None
+    assert abs(s["error_pct"]) < 5.0
+
+
+def test_summary_definitions_on_a_built_trace():
+    from deploy.simulate import Trace
+
+    trace = Trace()
+    dt = 0.004
+    for k in range(1000):
+        t = (k + 1) * dt
+        moving = t < 1.0
+        trace.t.append(t)
+        trace.q_true.append([0.5 * min(t, 1.0)])
+        # Overshoots to 0.3 at t = 1.2 s, inside the band from t = 1.5 s.
+        mass = 0.3 if 1.1 < t < 1.3 else (0.26 if t < 1.5 else 0.251)
+        trace.mass.append(mass)
+        trace.std.append(0.001)
+        trace.reason.append("moving" if moving else "still")
+    s = summarize(trace, 0.25)
+    # At rest once within STOP_BAND_RAD (5 mrad) of the final pose: 0.5·t reaches 0.495 at 0.99 s.
+    assert s["stop_time_s"] == pytest.approx(0.99, abs=dt)
+    assert s["settle_time_s"] == pytest.approx(1.5 - 0.99, abs=2 * dt)
+    assert s["overshoot_pct"] == pytest.approx(20.0)
+    assert s["error_pct"] == pytest.approx(0.4)
