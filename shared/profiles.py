@@ -146,11 +146,11 @@ def custom_profile(
     rng = np.random.default_rng(0)
     candidates = np.clip(home + rng.uniform(-1.0, 1.0, size=(256, robot.n)), lower, upper)
     offset = np.zeros(3)
-    loads = [np.linalg.norm(robot.payload_gravity_regressor(q, tip_frame, offset)) for q in candidates]
-    grasp_pose = candidates[int(np.argmax(loads))]
+    regressors = [robot.payload_gravity_regressor(q, tip_frame, offset) for q in candidates]
+    grasp_pose = candidates[int(np.argmax([np.linalg.norm(y) for y in regressors]))]
     disturbance = max(
-        float(np.max(np.abs(np.linalg.solve(robot.mass_matrix(q), robot.payload_gravity_regressor(q, tip_frame, offset)))))
-        for q in candidates
+        float(np.max(np.abs(np.linalg.solve(robot.mass_matrix(q), loaded))))
+        for q, loaded in zip(candidates, regressors, strict=True)
     )
     bound = 2.0 * disturbance * max_payload_kg
     omega = 2.0 * np.pi * 0.5

@@ -70,9 +70,13 @@ class EstimatorConfig(BaseModel):
         description="lsq/smo: the EKF's model adds the confident payload's weight m̂·J_cᵀg to u, and the "
         "controller holds it. The paper (method paper) does neither, and carries the steady bias it reports.",
     )
-    filter_cutoff_hz: float = Field(default=1.0, gt=0, le=100, description="Butterworth cutoff on the SMO injection, Hz.")
+    filter_cutoff_hz: float = Field(
+        default=1.0, gt=0, le=100, description="Butterworth cutoff on the SMO injection, Hz."
+    )
     filter_order: int = Field(default=4, ge=1, le=10, description="Butterworth order (SMO injection).")
-    speed_gate: float = Field(default=0.5, gt=0, le=100, description="paper: no estimate while ‖q̂̇‖₂ exceeds this, rad/s.")
+    speed_gate: float = Field(
+        default=0.5, gt=0, le=100, description="paper: no estimate while ‖q̂̇‖₂ exceeds this, rad/s."
+    )
     theta_threshold: float = Field(
         default=0.2, ge=0, le=1.5, description="paper: no estimate while θ is within this of hanging or upright, rad."
     )
