@@ -22,7 +22,7 @@ Methods (``EstimatorConfig.method``):
   measured positions over a short window, so q and u are taken from that window's centre.
   Why not the SMO: at rest its sign() turns every count of encoder noise into ±α of injection,
   while this residual carries that noise only through G(q)'s gentle slope and a filtered
-  momentum; it is an order of magnitude smoother on the same data (bench/accuracy.py), and it
+  momentum; at rest its estimate is ~20x steadier on the same data (bench/chattering.py), and it
   has no velocity bias (see WindowedSlope).
 """
 
@@ -67,11 +67,14 @@ class EstimatorConfig(BaseModel):
     ekf: EKFConfig = Field(default_factory=EKFConfig, description="Extended Kalman filter.")
     payload_compensation: bool = Field(
         default=True,
-        description="lsq/smo: the EKF's model adds the confident payload's weight m̂·J_cᵀg to u, and the "
-        "controller holds it. The paper (method paper) does neither, and carries the steady bias it reports.",
+        description="lsq: the EKF's model adds the confident payload's weight m̂·J_cᵀg to u, and the controller "
+        "holds it. The SMO methods do neither, as in the paper, and carry the steady bias it reports: their "
+        "estimates wander by several percent at rest, and fed back they keep a light arm moving.",
     )
     filter_cutoff_hz: float = Field(
-        default=1.0, gt=0, le=100, description="Butterworth cutoff on the SMO injection, Hz."
+        default=1.0 / (2.0 * math.pi), gt=0, le=100,
+        description="Butterworth cutoff on the SMO injection, Hz. The paper says 1 Hz, the authors' code used "
+        "1 rad/s; 1 rad/s (the default) gives a 10x steadier estimate at rest (bench/cutoff.py).",
     )
     filter_order: int = Field(default=4, ge=1, le=10, description="Butterworth order (SMO injection).")
     speed_gate: float = Field(
@@ -95,7 +98,7 @@ class EstimatorConfig(BaseModel):
     lsq_memory_s: float = Field(default=2.0, gt=0, le=3600, description="lsq: forgetting time constant of the RLS, s.")
     lsq_min_samples: int = Field(default=25, ge=1, le=100_000, description="lsq: samples before a first estimate.")
     max_relative_std: float = Field(
-        default=0.05, gt=0, le=10,
+        default=0.025, gt=0, le=10,
         description="lsq/smo: publish a mass only once its σ is within this fraction of it (or std_floor_kg).",
     )
     std_floor_kg: float = Field(
@@ -228,9 +231,9 @@ class MassEstimator:
             tau_o, mass, std, reason = self._smo_least_squares(sample.q)
         else:
             tau_o, mass, std, reason = self._momentum_least_squares(sample.q, tau)
+        if method == "lsq" and self.config.payload_compensation:
+            self._update_fault_torque(mass, std, reason)
         if method != "paper":
-            if self.config.payload_compensation:
-                self._update_fault_torque(mass, std, reason)
             if mass is not None and std > max(self.config.max_relative_std * abs(mass), self.config.std_floor_kg):
                 mass, reason = None, "uncertain"
         return EstimatorTick(

@@ -107,9 +107,14 @@ class RecursiveMassLeastSquares:
     """Exponentially weighted recursive least squares for a scalar mass over samples τ_o,k ≈ m·y_k.
 
     Forgetting with time constant ``memory_s`` lets early samples (taken while the arm was still
-    settling) fade instead of biasing the answer for ever. The standard deviation is the LS one,
-    σ̂²/Σyᵀy, inflated by (1+ρ)/(1−ρ) for the lag-one correlation ρ of the residuals: consecutive
-    residuals share the controller's slowly varying torque, so they are far from independent.
+    settling) fade instead of biasing the answer for ever.
+
+    The estimate is the weighted mean of the per-sample solutions m_k = y_kᵀτ_k / y_kᵀy_k with
+    weights a_k = w_k·‖y_k‖² (w_k the forgetting weight), and its standard deviation is that of a
+    weighted mean of a correlated series: the weighted spread of m_k, times Σa²/(Σa)², times
+    (1+ρ)/(1−ρ) for the lag-one autocorrelation ρ of m_k − m̂. The residuals are low-pass filtered
+    upstream, so consecutive samples are far from independent (ρ ≈ 0.9-0.99, capped at 0.99); treating them as
+    independent would claim a σ ten times too small.
     """
 
     def __init__(self, sample_period_s: float, memory_s: float) -> None:
@@ -120,12 +125,12 @@ class RecursiveMassLeastSquares:
         self.count = 0
         self._syy = 0.0
         self._sy_tau = 0.0
-        self._stau_tau = 0.0
-        self._weight = 0.0
+        self._sa2 = 0.0
+        self._sam2 = 0.0
+        self._samples = 0.0
         self._rho_num = 0.0
         self._rho_den = 0.0
-        self._last_residual: np.ndarray | None = None
-        self._joints = 0
+        self._last_deviation: float | None = None
 
     @property
     def mass_kg(self) -> float:
@@ -133,30 +138,34 @@ class RecursiveMassLeastSquares:
 
     @property
     def mean_regressor_norm(self) -> float:
-        """RMS of ‖y‖ over the (weighted) samples: how well the data pins the mass down, N·m/kg."""
-        samples = self._weight / self._joints if self._joints else 0.0
-        return math.sqrt(self._syy / samples) if samples > 0 else 0.0
+        """RMS of ‖y‖ over the weighted samples: how well the data pins the mass down, N·m/kg."""
+        return math.sqrt(self._syy / self._samples) if self._samples > 0 else 0.0
 
     def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
         lam = self.forget
-        self._syy = lam * self._syy + float(regressor @ regressor)
-        self._sy_tau = lam * self._sy_tau + float(regressor @ tau_o)
-        self._stau_tau = lam * self._stau_tau + float(tau_o @ tau_o)
-        self._weight = lam * self._weight + len(tau_o)
-        self._joints = len(tau_o)
-        residual = tau_o - self.mass_kg * regressor
-        if self._last_residual is not None:
-            self._rho_num = lam * self._rho_num + float(residual @ self._last_residual)
-            self._rho_den = lam * self._rho_den + float(residual @ residual)
-        self._last_residual = residual
+        weight = float(regressor @ regressor)
+        self._samples = lam * self._samples + 1.0
         self.count += 1
+        if weight <= 0.0:
+            self._syy *= lam
+            self._sy_tau *= lam
+            return
+        sample_mass = float(regressor @ tau_o) / weight
+        self._syy = lam * self._syy + weight
+        self._sy_tau = lam * self._sy_tau + weight * sample_mass
+        self._sa2 = lam * lam * self._sa2 + weight * weight
+        self._sam2 = lam * self._sam2 + weight * sample_mass * sample_mass
+        deviation = sample_mass - self.mass_kg
+        if self._last_deviation is not None:
+            self._rho_num = lam * self._rho_num + deviation * self._last_deviation
+            self._rho_den = lam * self._rho_den + deviation * deviation
+        self._last_deviation = deviation
 
     @property
     def std_kg(self) -> float:
         if self.count < 3 or self._syy <= 0:
             return math.inf
-        sse = max(self._stau_tau - self._sy_tau**2 / self._syy, 0.0)
-        sigma2 = sse / max(self._weight - 1.0, 1.0)
+        spread = max(self._sam2 / self._syy - self.mass_kg**2, 0.0)
         rho = self._rho_num / self._rho_den if self._rho_den > 0 else 0.0
         rho = min(max(rho, 0.0), 0.99)
-        return math.sqrt(sigma2 / self._syy * (1 + rho) / (1 - rho))
+        return math.sqrt(spread * self._sa2 / self._syy**2 * (1 + rho) / (1 - rho))
