@@ -233,9 +233,9 @@ class MassEstimator:
             tau_o, mass, std, reason = self._momentum_least_squares(sample.q, tau)
         if method == "lsq" and self.config.payload_compensation:
             self._update_fault_torque(mass, std, reason)
-        if method != "paper":
-            if mass is not None and std > max(self.config.max_relative_std * abs(mass), self.config.std_floor_kg):
-                mass, reason = None, "uncertain"
+        publishable = max(self.config.max_relative_std * abs(mass or 0.0), self.config.std_floor_kg)
+        if method != "paper" and mass is not None and std > publishable:
+            mass, reason = None, "uncertain"
         return EstimatorTick(
             sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), self.smo.q_hat.copy(), self.smo.v_hat.copy(),
             tau_o, mass, std, reason, self._fault_mass,

@@ -109,28 +109,32 @@ class RecursiveMassLeastSquares:
     Forgetting with time constant ``memory_s`` lets early samples (taken while the arm was still
     settling) fade instead of biasing the answer for ever.
 
-    The estimate is the weighted mean of the per-sample solutions m_k = y_kᵀτ_k / y_kᵀy_k with
-    weights a_k = w_k·‖y_k‖² (w_k the forgetting weight), and its standard deviation is that of a
-    weighted mean of a correlated series: the weighted spread of m_k, times Σa²/(Σa)², times
-    (1+ρ)/(1−ρ) for the lag-one autocorrelation ρ of m_k − m̂. The residuals are low-pass filtered
-    upstream, so consecutive samples are far from independent (ρ ≈ 0.9-0.99, capped at 0.99); treating them as
-    independent would claim a σ ten times too small.
+    The standard deviation comes from batch means: the same least squares over consecutive blocks
+    of ``block_s``, whose spread, weighted like the samples and divided by the effective number of
+    blocks in memory, is the variance of the estimate. Per-sample formulas do not work here: the
+    residual is low-pass filtered and contains the derivative of a filtered momentum, so its
+    autocorrelation is strongly positive at short lags and negative at longer ones. An iid
+    formula claims a σ ten times too small; an AR(1) correction one ten times too large.
     """
 
-    def __init__(self, sample_period_s: float, memory_s: float) -> None:
+    def __init__(self, sample_period_s: float, memory_s: float, block_s: float = 0.25) -> None:
         self.forget = math.exp(-sample_period_s / memory_s)
+        self.block_samples = max(1, round(block_s / sample_period_s))
+        self.block_forget = self.forget**self.block_samples
         self.reset()
 
     def reset(self) -> None:
         self.count = 0
         self._syy = 0.0
         self._sy_tau = 0.0
-        self._sa2 = 0.0
-        self._sam2 = 0.0
         self._samples = 0.0
-        self._rho_num = 0.0
-        self._rho_den = 0.0
-        self._last_deviation: float | None = None
+        self._block_yy = 0.0
+        self._block_y_tau = 0.0
+        self._blocks = 0
+        self._bw = 0.0
+        self._bw2 = 0.0
+        self._bwm = 0.0
+        self._bwm2 = 0.0
 
     @property
     def mass_kg(self) -> float:
@@ -143,29 +147,29 @@ class RecursiveMassLeastSquares:
 
     def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
         lam = self.forget
-        weight = float(regressor @ regressor)
+        yy = float(regressor @ regressor)
+        y_tau = float(regressor @ tau_o)
         self._samples = lam * self._samples + 1.0
+        self._syy = lam * self._syy + yy
+        self._sy_tau = lam * self._sy_tau + y_tau
+        self._block_yy += yy
+        self._block_y_tau += y_tau
         self.count += 1
-        if weight <= 0.0:
-            self._syy *= lam
-            self._sy_tau *= lam
-            return
-        sample_mass = float(regressor @ tau_o) / weight
-        self._syy = lam * self._syy + weight
-        self._sy_tau = lam * self._sy_tau + weight * sample_mass
-        self._sa2 = lam * lam * self._sa2 + weight * weight
-        self._sam2 = lam * self._sam2 + weight * sample_mass * sample_mass
-        deviation = sample_mass - self.mass_kg
-        if self._last_deviation is not None:
-            self._rho_num = lam * self._rho_num + deviation * self._last_deviation
-            self._rho_den = lam * self._rho_den + deviation * deviation
-        self._last_deviation = deviation
+        if self.count % self.block_samples == 0 and self._block_yy > 0:
+            lam_b = self.block_forget
+            block_mass = self._block_y_tau / self._block_yy
+            self._bw = lam_b * self._bw + self._block_yy
+            self._bw2 = lam_b * lam_b * self._bw2 + self._block_yy**2
+            self._bwm = lam_b * self._bwm + self._block_yy * block_mass
+            self._bwm2 = lam_b * self._bwm2 + self._block_yy * block_mass**2
+            self._blocks += 1
+            self._block_yy = self._block_y_tau = 0.0
 
     @property
     def std_kg(self) -> float:
-        if self.count < 3 or self._syy <= 0:
+        if self._blocks < 3 or self._bw <= 0:
             return math.inf
-        spread = max(self._sam2 / self._syy - self.mass_kg**2, 0.0)
-        rho = self._rho_num / self._rho_den if self._rho_den > 0 else 0.0
-        rho = min(max(rho, 0.0), 0.99)
-        return math.sqrt(spread * self._sa2 / self._syy**2 * (1 + rho) / (1 - rho))
+        mean = self._bwm / self._bw
+        spread = max(self._bwm2 / self._bw - mean**2, 0.0)
+        effective_blocks = self._bw**2 / self._bw2
+        return math.sqrt(spread / max(effective_blocks - 1.0, 1.0))
