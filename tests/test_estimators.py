@@ -315,9 +315,9 @@ def test_recursive_mass_least_squares_converges_with_shrinking_std():
     for k in range(1, 3001):
         y = rng.normal(size=7)
         rls.update(mass * y + rng.normal(scale=0.05, size=7), y)
-        if k in (200, 3000):
+        if k in (400, 3000):
             stds[k] = rls.std_kg
-    assert stds[3000] < stds[200] / 2.5
+    assert stds[3000] < stds[400] / 1.8  # √(3000/400) ≈ 2.7, estimated from few blocks at k = 400
     assert abs(rls.mass_kg - mass) < 4 * stds[3000]
     assert abs(rls.mass_kg - mass) < 0.005
     # With iid noise of σ=0.05 the std is σ/√(Σ yᵀy) ≈ 0.05/√(3000·7); batch means over 48 blocks
