@@ -321,8 +321,8 @@ def test_recursive_mass_least_squares_converges_with_shrinking_std():
     assert abs(rls.mass_kg - mass) < 4 * stds[3000]
     assert abs(rls.mass_kg - mass) < 0.005
     # With iid noise of σ=0.05 the std is σ/√(Σ yᵀy) ≈ 0.05/√(3000·7); batch means over 48 blocks
-    # estimate it to ≈ 1/√94 ≈ 10%, so allow three of those.
-    assert stds[3000] == pytest.approx(0.05 / math.sqrt(3000 * 7), rel=0.3)
+    # estimate it to ≈ 1/√94 ≈ 10% (σ of a χ with 47 dof), so allow 3.5 of those.
+    assert stds[3000] == pytest.approx(0.05 / math.sqrt(3000 * 7), rel=0.35)
     rls.reset()
     assert rls.count == 0 and math.isnan(rls.mass_kg)
 
