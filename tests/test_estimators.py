@@ -182,7 +182,7 @@ def test_implicit_step_satisfies_its_own_implicit_equations(justina):
     """One step from a large error: e⁺ and sign(e⁺) solve q̂⁺ = q̂ + h v̂⁺ + hλ|e⁺|^½ s, v̂⁺ = v̂ + h(f + α s)."""
     profile, robot = justina
     lam, alpha = profile.smo_lambda, profile.smo_alpha
-    observer = SuperTwistingObserver(robot, lam, alpha, SMOConfig())
+    observer = SuperTwistingObserver(robot, lam, alpha, SMOConfig(discretization="implicit"))
     q = np.array(profile.grasp_pose)
     observer.reset(q, np.zeros(robot.n))
     q_hat0, v_hat0 = observer.q_hat.copy(), observer.v_hat.copy()

@@ -8,13 +8,20 @@ low-pass filtered z2 is the disturbance acceleration φ.
 
 Two discretizations at the gateway's sample period h:
 
-* ``implicit`` (default): sign(e) is evaluated at the end of the step, which makes it set-valued
-  at e = 0. Per joint, with the prediction w = q_{k+1} − q̂_k − h v̂_k − h² f_k, the step has the
-  closed form below: inside the band |w| ≤ h²α the error is exactly zero and sign(e) = w/(h²α);
-  outside it |e| solves |e| + hλ|e|^½ = |w| − h²α. Without noise it does not chatter at all
-  (Acary & Brogliato's implicit sliding-mode scheme), at one ABA call per sample.
-* ``explicit``: forward Euler over ``substeps`` steps per sample, the measured q interpolated
-  linearly between samples; chatters at an amplitude that shrinks with the substep.
+* ``explicit`` (default): forward Euler over ``substeps`` (10) steps per sample, the measured q
+  interpolated linearly between samples. Its numerical chattering shrinks with the substep.
+* ``implicit``: sign(e) is evaluated at the end of the step, which makes it set-valued at e = 0.
+  Per joint, with the prediction w = q_{k+1} − q̂_k − h v̂_k − h² f_k, the step has a closed form:
+  inside the band |w| ≤ h²α the error is exactly zero and sign(e) = w/(h²α); outside it |e|
+  solves |e| + hλ|e|^½ = |w| − h²α (Acary & Brogliato's implicit sliding-mode scheme). Without
+  noise it does not chatter at all, at one ABA call per sample.
+
+Which to use was measured (bench/chattering.py, Justina at rest, ±2 counts of encoder noise): the
+noise, not the discretization, dominates. ±2 counts is ~40× the implicit band h²α, so sign(e)
+saturates at ±1 every sample in either scheme. Sub-stepping still does better under noise: v̂'s
+sample-to-sample change is 12.9 mrad/s RMS against 17.2 for the implicit scheme, and the mass
+estimate at rest scatters 1.1 g (smo) / 1.7 g (paper) against 2.0 / 2.1 g, for ~100 µs more per
+tick (bench/step_time.py), well inside the 4 ms sample.
 
 sign() may be smoothed as tanh(e / 2γ) (the authors' code used γ = 1e-4); that only applies to
 the explicit scheme, since the implicit one needs the true set-valued sign.
@@ -38,7 +45,7 @@ class SMOConfig(BaseModel):
     smo_lambda: float | None = Field(default=None, gt=0, le=1e4, description="λ, rad^½/s; None: profile.")
     smo_alpha: float | None = Field(default=None, gt=0, le=1e5, description="α, rad/s²; None: profile.")
     discretization: Literal["implicit", "explicit"] = Field(
-        default="implicit", description="Implicit (no numerical chattering) or explicit Euler with substeps."
+        default="explicit", description="Explicit Euler with substeps, or implicit (no numerical chattering)."
     )
     substeps: int = Field(default=10, ge=1, le=1000, description="Euler steps per sample (explicit only).")
     sign_smoothing: float | None = Field(
