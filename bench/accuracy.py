@@ -1,9 +1,8 @@
 """The accuracy table: final mass estimate, its error, and how fast it gets there, per method and case.
 
 What it measures: one ``deploy.simulate.run`` (``--duration`` s, default 20) per case x method x
-seed (methods: ``services.estimator.core.METHODS``, i.e. the default residual method - ``hybrid``,
-or ``lsq`` in later versions - ``smo`` and ``paper``), with ``SimulationConfig(robot, mass_kg,
-com_offset, param_error, estimator={"method": m}, seed=s)``. The cases:
+seed (methods ``lsq``, ``smo`` and ``paper``), with ``SimulationConfig(robot, mass_kg, com_offset,
+param_error, estimator={"method": m}, seed=s)``. The cases:
 
 * ``justina m=...``: Justina with 0.1, 0.25 and 0.5 kg at the profile's grasp point.
 * ``justina perr=...``: 0.25 kg with the estimator's link masses and inertias off by -20% / +20%.

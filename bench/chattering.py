@@ -1,12 +1,11 @@
 """SMO chattering at rest, and the noise of the mass estimate at rest, per method and discretization.
 
 What it measures: the default Justina experiment (``deploy.simulate.run``, 0.25 kg, ``--duration``
-s, default 20) for every estimator method the library has (``services.estimator.core.METHODS``:
-the default residual method - ``hybrid`` or ``lsq`` depending on the version - ``smo`` and
-``paper``) with each SMO discretization:
+s, default 20) for every estimator method (``services.estimator.core.METHODS``: ``lsq``, ``smo``
+and ``paper``) with each SMO discretization:
 
-* ``implicit``: the default, set-valued sign() solved exactly per sample;
-* ``explicit/1`` and ``explicit/10``: forward Euler with 1 or 10 substeps per sample;
+* ``implicit``: set-valued sign() solved exactly per sample;
+* ``explicit/1`` and ``explicit/10``: forward Euler with 1 or 10 substeps per sample (10: the default);
 * ``explicit/10 tanh(1e-04)``: explicit (``--tanh-substeps``, default 10) with sign(e) smoothed to
   tanh(e / 2*gamma), gamma = 1e-4 rad, as in the authors' code.
 

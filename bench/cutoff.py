@@ -5,8 +5,7 @@ s, default 20) with one cutoff changed per run:
 
 * methods ``smo`` and ``paper``: ``EstimatorConfig.filter_cutoff_hz``, the Butterworth on the SMO
   injection, over 0.159 Hz (= 1 rad/s, the authors' code), 0.5, 1, 2 and 4 Hz;
-* the default residual method (``hybrid``, or ``lsq`` in versions that renamed it): its own
-  residual filter, ``static_cutoff_hz`` (``lsq_cutoff_hz``), over 0.5, 1, 2 and 4 Hz.
+* the default method ``lsq``: its residual filter, ``lsq_cutoff_hz``, over 0.5, 1, 2 and 4 Hz.
 
 Columns (mean over ``--seeds`` noise seeds; ``*`` marks the library's current default value):
 
@@ -32,7 +31,7 @@ import numpy as np
 from _common import Column, emit, parallel_map, report_warnings, rest_mass_stats, run_quietly
 
 from deploy.simulate import SETTLE_BAND, SimulationConfig
-from services.estimator.core import METHODS, EstimatorConfig
+from services.estimator.core import EstimatorConfig
 
 SMO_CUTOFFS = [0.159, 0.5, 1.0, 2.0, 4.0]
 RESIDUAL_CUTOFFS = [0.5, 1.0, 2.0, 4.0]
@@ -52,21 +51,9 @@ COLUMNS = [
 ]
 
 
-def residual_method() -> tuple[str, str] | None:
-    """(method, its residual-filter cutoff field) for whichever name this library version uses."""
-    fields = EstimatorConfig.model_fields
-    for method, field in (("hybrid", "static_cutoff_hz"), ("lsq", "lsq_cutoff_hz")):
-        if method in METHODS and field in fields:
-            return method, field
-    return None
-
-
 def sweep() -> list[tuple[str, str, float]]:
-    jobs = [(m, "filter_cutoff_hz", c) for m in ("smo", "paper") if m in METHODS for c in SMO_CUTOFFS]
-    residual = residual_method()
-    if residual is not None:
-        jobs += [(residual[0], residual[1], c) for c in RESIDUAL_CUTOFFS]
-    return jobs
+    jobs = [(m, "filter_cutoff_hz", c) for m in ("smo", "paper") for c in SMO_CUTOFFS]
+    return jobs + [("lsq", "lsq_cutoff_hz", c) for c in RESIDUAL_CUTOFFS]
 
 
 def run_one(job: tuple[str, str, float, str, float, float, int, float]) -> dict[str, Any]:

@@ -6,9 +6,8 @@ grasp pose, hold it) per configuration, ``--warmup`` + ``--ticks`` samples long.
 (class-level, so the objects are exactly the ones ``run`` builds) and each call is timed on its own
 with ``time.perf_counter_ns``; the trajectory, the trace bookkeeping and the wrappers themselves are
 outside the timed spans. The first ``--warmup`` calls are dropped. Rows: every estimator method
-the library has (``services.estimator.core.METHODS``: the default residual method - ``hybrid``, or
-``lsq`` in later versions - ``smo`` and ``paper``) with each SMO discretization (implicit; explicit
-with ``--substeps`` Euler steps per sample, default 10).
+(``lsq``, ``smo`` and ``paper``) with each SMO discretization (implicit; explicit with
+``--substeps`` Euler steps per sample, default 10).
 
 How to read it:
 
