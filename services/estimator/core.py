@@ -205,7 +205,8 @@ class MassEstimator:
         self.velocity = np.zeros(n)
         self._window_centre.clear()
         self.rls.reset()
-        residual, _ = self._momentum_terms(sample.q, np.zeros(n), np.zeros(n))
+        # Start the filter in the steady state of an arm at rest held by its own gravity torque.
+        residual, _ = self._momentum_terms(sample.q, np.zeros(n), self.robot.gravity_torque(sample.q))
         self.residual_filter.reset(np.concatenate([residual, np.zeros(2 * n)]))
         self._momenta_prev = np.zeros(2 * n)
         self._fault_torque = np.zeros(n)
