@@ -53,6 +53,14 @@ def build_parser() -> argparse.ArgumentParser:
     out = sim.add_argument_group("output")
     out.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
     out.add_argument("--plot", type=Path, metavar="FILE.png", help="write the paper's figures to a PNG")
+    up = commands.add_parser(
+        "up",
+        help="run this machine's services and a Zenoh router until Ctrl-C",
+        description="Start a Zenoh router and the services of the deployment, restart those that crash, "
+        "and on SIGINT/SIGTERM stop them in order (controller first, gateway last).",
+    )
+    up.add_argument("--config", type=Path, metavar="FILE",
+                    help="deployment TOML (default: the simulated arm on loopback)")
     return parser
 
 
@@ -61,6 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "simulate":
             return _simulate(args)
+        if args.command == "up":
+            return _up(args)
     except UsageError as e:
         sys.stderr.write(f"armscale {args.command}: {e}\n")
         return EXIT_BAD_INPUT
@@ -106,6 +116,23 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.json:
         sys.stdout.write(json.dumps(result.summary) + "\n")
     return 0
+
+
+def _up(args: argparse.Namespace) -> int:
+    from deploy.config import ConfigError, load_config
+    from deploy.supervisor import Supervisor
+    from shared.service import configure_logging
+    from shared.zenoh_session import ZenohUnavailable
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as e:
+        raise UsageError(str(e)) from e
+    configure_logging("supervisor")
+    try:
+        return Supervisor(config, config_path=args.config).run_until_signal()
+    except ZenohUnavailable as e:
+        raise UsageError(str(e)) from e
 
 
 _OPTION_OF_FIELD = {

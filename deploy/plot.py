@@ -10,26 +10,36 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from deploy.simulate import SETTLE_BAND, SimulationResult
+from deploy.simulate import SETTLE_BAND, SimulationResult, Trace
 
 
 def plot_result(result: SimulationResult, path: Path) -> None:
     """Write a PNG: per-joint measured / EKF / SMO / desired positions, then mass vs time."""
-    trace = result.trace
+    config = result.config
+    title = f"armscale simulate: {result.profile.name}, {config.mass_kg} kg, method {config.estimator.method}"
+    plot_trace(result.trace, result.summary, config.mass_kg, config.estimator.method, title, path)
+
+
+def plot_trace(trace: Trace, summary: dict[str, object], true_mass: float, method: str, title: str, path: Path) -> None:
+    """The same figure from any trace; series that were not recorded (empty) are left out."""
     t = np.array(trace.t)
-    q_meas, q_ekf, q_smo = np.array(trace.q_measured), np.array(trace.q_ekf), np.array(trace.q_smo)
-    q_des = np.array(trace.q_desired)
+    q_meas = np.array(trace.q_measured)
     n = q_meas.shape[1]
+    series = [
+        (trace.q_measured, "measured", {"color": "0.7", "lw": 0.6}),
+        (trace.q_smo, "SMO", {"color": "tab:orange", "lw": 0.6}),
+        (trace.q_ekf, "EKF", {"color": "tab:blue", "lw": 1.0}),
+        (trace.q_desired, "desired", {"color": "k", "lw": 0.8, "ls": "--"}),
+    ]
+    recorded = [(np.array(values), label, style) for values, label, style in series if len(values) == t.size]
     cols = 2
     rows = (n + 1) // cols + 1
     fig, axes = plt.subplots(rows, cols, figsize=(11, 2.2 * rows), sharex=True)
     flat = axes.ravel()
     for j in range(n):
         ax = flat[j]
-        ax.plot(t, q_meas[:, j], color="0.7", lw=0.6, label="measured")
-        ax.plot(t, q_smo[:, j], color="tab:orange", lw=0.6, label="SMO")
-        ax.plot(t, q_ekf[:, j], color="tab:blue", lw=1.0, label="EKF")
-        ax.plot(t, q_des[:, j], color="k", lw=0.8, ls="--", label="desired")
+        for values, label, style in recorded:
+            ax.plot(t, values[:, j], label=label, **style)
         ax.set_ylabel(f"q{j + 1} [rad]")
         ax.tick_params(labelbottom=True)
         if j == 0:
@@ -40,17 +50,16 @@ def plot_result(result: SimulationResult, path: Path) -> None:
     for ax in flat[-cols:]:
         ax.remove()
     mass_ax = fig.add_subplot(gs[-1, :], sharex=flat[0])
-    true_mass = result.config.mass_kg
     mass = np.array(trace.mass)
     std = np.array(trace.std)
     finite = np.isfinite(std)
-    mass_ax.plot(t, mass, color="tab:green", lw=1.0, label=f"estimate ({result.config.estimator.method})")
+    mass_ax.plot(t, mass, color="tab:green", lw=1.0, label=f"estimate ({method})")
     mass_ax.fill_between(t, np.where(finite, mass - 2 * std, np.nan), np.where(finite, mass + 2 * std, np.nan),
                          color="tab:green", alpha=0.2, label="±2σ")
     mass_ax.axhline(true_mass, color="k", lw=0.8, label="true mass")
     if true_mass > 0:
         mass_ax.axhspan(true_mass * (1 - SETTLE_BAND), true_mass * (1 + SETTLE_BAND), color="0.85", zorder=0)
-    stop = result.summary.get("stop_time_s")
+    stop = summary.get("stop_time_s")
     if isinstance(stop, float):
         mass_ax.axvline(stop, color="tab:red", lw=0.8, ls=":", label="arm at rest")
     finite_mass = mass[np.isfinite(mass)]
@@ -60,7 +69,7 @@ def plot_result(result: SimulationResult, path: Path) -> None:
     mass_ax.set_xlabel("time [s]")
     mass_ax.set_ylabel("mass [kg]")
     mass_ax.legend(fontsize=7, ncol=5, loc="lower right")
-    fig.suptitle(f"armscale simulate: {result.profile.name}, {true_mass} kg, method {result.config.estimator.method}")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,0 +1,63 @@
+"""A client of a running armscale stack, as any other robot subsystem would be.
+
+Only the documented contract is used (docs/interfaces.md): key expressions, msgpack maps,
+liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+
+import zenoh
+
+from shared.keys import Keys
+from shared.schemas.codec import DecodeError, decode, encode
+from shared.schemas.report import MassReport
+from shared.schemas.requests import Goal, SimPayload
+
+SERVICES = ("gateway", "estimator", "controller", "reporter")
+
+
+class StackUnavailableError(RuntimeError):
+    """The stack did not answer in time."""
+
+
+class StackClient:
+    """Goals, payloads and mass queries against one robot's stack."""
+
+    def __init__(self, session: zenoh.Session, robot: str) -> None:
+        self.session = session
+        self.keys = Keys(robot)
+
+    def alive_services(self) -> set[str]:
+        replies = self.session.liveliness().get(self.keys.key("alive/*"), timeout=1.0)
+        prefix = self.keys.key("alive/")
+        return {str(r.ok.key_expr).removeprefix(prefix) for r in replies if r.ok is not None}
+
+    def wait_for(self, services: Iterable[str], timeout_s: float) -> None:
+        wanted = set(services)
+        deadline = time.monotonic() + timeout_s
+        while True:
+            missing = wanted - self.alive_services()
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                raise StackUnavailableError(f"services not up after {timeout_s:.0f} s: {', '.join(sorted(missing))}")
+            time.sleep(0.2)
+
+    def query_mass(self, timeout_s: float = 2.0) -> MassReport:
+        for reply in self.session.get(self.keys.mass, timeout=timeout_s):
+            if reply.ok is None:
+                continue
+            try:
+                return decode(bytes(reply.ok.payload.to_bytes()), MassReport)
+            except DecodeError as e:
+                raise StackUnavailableError(f"the reporter answered with an invalid report: {e}") from e
+        raise StackUnavailableError(f"no answer on {self.keys.mass} within {timeout_s:.1f} s (is the reporter up?)")
+
+    def put_goal(self, q: list[float]) -> None:
+        self.session.put(self.keys.goal, encode(Goal(q=q)))
+
+    def put_payload(self, mass_kg: float, com_offset: list[float] | None = None) -> None:
+        self.session.put(self.keys.sim_payload, encode(SimPayload(mass_kg=mass_kg, com_offset=com_offset)))

@@ -1,0 +1,102 @@
+"""One deployment, one TOML file: a section per service plus the Zenoh settings.
+
+Every field has a default, so ``armscale up`` runs the simulated Justina with no file at all.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from gateway.sim.plant import PlantConfig
+from services.estimator.core import EstimatorConfig
+from shared.profiles import DEFAULT_ROBOT
+from shared.zenoh_session import DEFAULT_ENDPOINT, ZenohSettings
+
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class SimGatewayConfig(BaseModel):
+    """The simulated arm behind Zenoh."""
+
+    model_config = _STRICT
+    mode: Literal["realtime", "lockstep"] = Field(
+        default="realtime",
+        description="realtime: sample at the plant rate whatever happens. lockstep (tests, benchmarks): advance "
+        "one sample when the command answering the last one arrives, or after lockstep_timeout_s.",
+    )
+    lockstep_timeout_s: float = Field(default=0.2, gt=0, le=60, description="lockstep: longest wait for a command, s.")
+    initial_payload_kg: float = Field(default=0.0, ge=0, le=100, description="Object held from the start, kg.")
+    plant: PlantConfig = Field(default_factory=PlantConfig, description="Sampling, encoder and torque register.")
+
+
+class ControllerServiceConfig(BaseModel):
+    model_config = _STRICT
+    mean_speed: float = Field(default=0.5, gt=0, le=10, description="Quintic mean speed of the largest move, rad/s.")
+
+
+class ReporterConfig(BaseModel):
+    """How per-sample estimates become reports."""
+
+    model_config = _STRICT
+    settle_window_s: float = Field(
+        default=0.5, gt=0, le=60, description="settled: the estimate stays within 2σ of its window mean this long, s."
+    )
+    stale_after_s: float = Field(
+        default=0.5, gt=0, le=60, description="invalid: no estimate/mass for this long (gateway-clock or wall), s."
+    )
+    no_object_kg: float = Field(default=0.01, ge=0, le=10, description="Below max(this, 3σ) is no object, kg.")
+    publish_rate_hz: float = Field(default=10.0, gt=0, le=1000, description="Rate of the `mass` publication, Hz.")
+
+
+class SupervisorConfig(BaseModel):
+    model_config = _STRICT
+    router_listen: list[str] = Field(
+        default_factory=lambda: [DEFAULT_ENDPOINT],
+        description="Endpoints of the Zenoh router the supervisor runs; empty: use an external zenohd.",
+    )
+    restart_backoff_s: float = Field(default=0.5, gt=0, le=60, description="First restart delay, s; doubles.")
+    restart_backoff_max_s: float = Field(default=8.0, gt=0, le=600, description="Longest restart delay, s.")
+    stop_timeout_s: float = Field(default=1.0, gt=0, le=10, description="Wait per service after SIGTERM, s.")
+    services: list[Literal["gateway", "estimator", "controller", "reporter"]] = Field(
+        default_factory=lambda: ["gateway", "estimator", "controller", "reporter"],
+        description="Services this machine runs (a two-machine robot splits them).",
+    )
+
+
+class DeploymentConfig(BaseModel):
+    """A whole deployment of one robot."""
+
+    model_config = _STRICT
+    robot: str = Field(default=DEFAULT_ROBOT, description="Shipped robot profile, also the key prefix segment.")
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="How every service joins Zenoh.")
+    gateway: SimGatewayConfig = Field(default_factory=SimGatewayConfig, description="Sim gateway.")
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator service.")
+    controller: ControllerServiceConfig = Field(default_factory=ControllerServiceConfig, description="Controller.")
+    reporter: ReporterConfig = Field(default_factory=ReporterConfig, description="Reporter service.")
+    supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig, description="armscale up.")
+
+
+class ConfigError(ValueError):
+    """A deployment file that cannot be used; the message names the field."""
+
+
+def load_config(path: Path | None) -> DeploymentConfig:
+    """The deployment in ``path`` (TOML, or JSON as the supervisor hands it on), or the defaults."""
+    if path is None:
+        return DeploymentConfig()
+    try:
+        text = path.read_text()
+        data = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"cannot read {path}: {e}") from e
+    try:
+        return DeploymentConfig.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"{path}: {where}: {first['msg']}") from e

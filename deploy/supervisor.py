@@ -1,0 +1,454 @@
+"""``armscale up``: one Zenoh router plus the services of this machine, kept alive until told to stop.
+
+The supervisor is the only long-lived parent of the services, so it owns three guarantees that no
+single service can give on its own:
+
+* start order — the router exists before anything connects to it, and the gateway (which owns the
+  arm) comes up before the processes that command it;
+* stop order — the controller stops commanding first and the gateway, which makes the arm safe on
+  SIGTERM, goes last, then the router; the whole shutdown is bounded (5 s) so a stuck service can
+  never keep the machine from stopping;
+* no orphans — every child is in its own session (a terminal Ctrl-C reaches only the supervisor, so
+  the stop order holds), and every child is reaped, SIGKILLed with its process group if it ignores
+  SIGTERM.
+
+A crashed service is restarted with exponential backoff; one that keeps exiting with code 2 (bad
+configuration or unreachable Zenoh) is given up on, since restarting cannot fix its input.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import zenoh
+
+from deploy.config import DeploymentConfig
+from shared.service import EXIT_CONFIG, EXIT_OK, StopFlag
+from shared.zenoh_session import ZenohSettings, ZenohUnavailable, open_session
+
+#: service -> module run as ``python -m <module> --config FILE``. Tests may point entries at fakes.
+SERVICE_MODULES: dict[str, str] = {
+    "gateway": "gateway.sim.service",
+    "estimator": "services.estimator.service",
+    "controller": "services.controller.service",
+    "reporter": "services.reporter.service",
+}
+
+#: The gateway first: it owns the arm and publishes what the others consume; the controller last, once
+#: something is listening to what it commands.
+START_ORDER: tuple[str, ...] = ("gateway", "estimator", "reporter", "controller")
+
+#: Stopped phase by phase; services in one phase are stopped together. The controller stops commanding
+#: first, and the gateway — which makes the arm safe on SIGTERM — is the last one down.
+STOP_PHASES: tuple[tuple[str, ...], ...] = (("controller",), ("reporter", "estimator"), ("gateway",))
+
+#: Up this long, a service counts as healthy again: its next crash restarts after the shortest delay.
+STABLE_AFTER_S = 30.0
+#: Consecutive exits with EXIT_CONFIG after which a service is no longer restarted.
+CONFIG_FAILURES_TO_GIVE_UP = 3
+#: Whole-shutdown budget for the children; the router close and joins fit in what is left of 5 s.
+STOP_BUDGET_S = 4.0
+#: After SIGKILL, how long to wait for the kernel to let us reap the child.
+KILL_WAIT_S = 0.3
+#: How often the monitor looks at the children; bounds restart latency on top of the backoff.
+POLL_S = 0.05
+
+log = logging.getLogger("supervisor")
+
+LogSink = Callable[[str], object]
+
+
+class RouterUnavailable(ZenohUnavailable):
+    """The supervisor's own Zenoh router could not listen (usually: the port is taken)."""
+
+
+def _stderr_sink(line: str) -> None:
+    # Looked up per call, not bound at import: pytest and the CLI may swap sys.stderr.
+    sys.stderr.write(line)
+    sys.stderr.flush()
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+def _short_zenoh_error(error: BaseException) -> str:
+    """Zenoh errors carry Rust source locations and may span lines; the user needs one readable line."""
+    text = re.sub(r" at \S+\.rs:\d+\.?", "", str(error))
+    return " ".join(text.split())
+
+
+@dataclass
+class _Child:
+    """One service slot; the Popen inside it changes at each restart."""
+
+    service: str
+    backoff_s: float
+    process: subprocess.Popen[str] | None = None
+    reader: threading.Thread | None = None
+    started_at: float = 0.0
+    restart_at: float | None = None
+    config_failures: int = 0
+    restarts: int = 0
+    gave_up: bool = False
+
+
+class Supervisor:
+    """Runs this machine's share of a deployment; see the module docstring for the guarantees.
+
+    ``config_path`` is only where the configuration came from, for the log: the services are always
+    handed a JSON copy of the *validated* ``config``, so an in-process caller (``armscale demo``, tests)
+    can build a config in code and every service still sees exactly the same one.
+
+    ``log_sink`` receives every service output line, prefixed with ``[<service>] `` and ending in a
+    newline; it is called from several reader threads, but never concurrently. Default: stderr.
+    """
+
+    def __init__(
+        self, config: DeploymentConfig, config_path: Path | None = None, log_sink: LogSink | None = None
+    ) -> None:
+        self.config = config
+        self.config_path = config_path
+        self._sink = log_sink or _stderr_sink
+        self._sink_lock = threading.Lock()
+        listed = set(config.supervisor.services)
+        self._children: dict[str, _Child] = {
+            name: _Child(name, config.supervisor.restart_backoff_s) for name in START_ORDER if name in listed
+        }
+        # _lock guards the children table and is held around every poll()+signal pair, so a child is
+        # never reaped by one thread while another signals its (possibly reused) pid.
+        self._lock = threading.RLock()
+        self._stop_lock = threading.Lock()
+        self._stopping = threading.Event()
+        self._finished = threading.Event()
+        self._started = False
+        self._stopped = False
+        self._router: zenoh.Session | None = None
+        self._config_file: Path | None = None
+        self._monitor: threading.Thread | None = None
+        self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+
+    # ----------------------------------------------------------------------------------------------
+    # Public API
+
+    def start(self) -> None:
+        """Open the router, then start the services in START_ORDER; on any failure nothing is left running."""
+        with self._lock:
+            if self._started:
+                raise RuntimeError("a Supervisor starts once; make a new one")
+            self._started = True
+        try:
+            self._config_file = self._write_config()
+            self._open_router()
+            with self._lock:
+                for child in self._children.values():
+                    if self._stopping.is_set():
+                        break
+                    self._spawn(child)
+            self._monitor = threading.Thread(target=self._monitor_loop, name="supervisor-monitor", daemon=True)
+            self._monitor.start()
+        except BaseException:
+            self.stop()
+            raise
+        where = self.config_path or "built-in defaults"
+        log.info("supervising %s (config: %s)", ", ".join(self._children) or "no services", where)
+
+    def stop(self) -> None:
+        """Stop everything in STOP_PHASES order, then the router; idempotent, returns within 5 s."""
+        self._stopping.set()  # before taking any lock: no restart may begin from here on
+        with self._stop_lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            deadline = time.monotonic() + STOP_BUDGET_S
+            try:
+                if self._monitor is not None and self._monitor is not threading.current_thread():
+                    self._monitor.join(timeout=1.0)
+                self._stop_children(deadline)
+                self._join_readers(deadline + 0.3)
+            finally:
+                self._close_router()
+                self._remove_config_file()
+                self._finished.set()
+                log.info("stopped")
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until stopped, or until every service has been given up on; False on timeout.
+
+        Giving up on all of them ends the wait because nothing would ever run again: ``armscale up``
+        then exits rather than hang with only a router.
+        """
+        return self._finished.wait(timeout)
+
+    def run_until_signal(self) -> int:
+        """Start (if needed), block until SIGINT/SIGTERM, stop; the exit code for ``armscale up``.
+
+        Handlers are installed before starting, so a Ctrl-C during start-up still stops in order
+        rather than raising KeyboardInterrupt half-way; the previous handlers are restored after.
+        Must run in the main thread (Python delivers signals only there).
+        """
+        previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        flag = StopFlag().install()
+        try:
+            if not self._started:
+                self.start()
+            while not flag.stopped and not self._finished.is_set():
+                flag.event.wait(0.2)
+            gave_up_on_all = self._finished.is_set() and not self._stopped
+            if flag.stopped:
+                log.info("signal received, stopping")
+        finally:
+            self.stop()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        if gave_up_on_all:
+            log.error("every service was given up on; exiting")
+            return EXIT_CONFIG
+        return EXIT_OK
+
+    @property
+    def restart_counts(self) -> dict[str, int]:
+        """service -> how many times it was restarted (the first start does not count)."""
+        with self._lock:
+            return {name: child.restarts for name, child in self._children.items()}
+
+    @property
+    def gave_up(self) -> frozenset[str]:
+        """Services no longer restarted because they kept exiting with EXIT_CONFIG."""
+        with self._lock:
+            return frozenset(name for name, child in self._children.items() if child.gave_up)
+
+    def pids(self) -> dict[str, int | None]:
+        """service -> pid of its live process, or None while it is down, waiting for a restart, or given up."""
+        with self._lock:
+            return {name: child.process.pid if self._alive(child) else None for name, child in self._children.items()}
+
+    def is_running(self, service: str) -> bool:
+        with self._lock:
+            child = self._children.get(service)
+            return child is not None and self._alive(child)
+
+    def __enter__(self) -> Supervisor:
+        self.start()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+    # ----------------------------------------------------------------------------------------------
+    # Start-up
+
+    def _write_config(self) -> Path:
+        """The validated config as JSON (load_config reads .json as JSON); 0600, so only we can read it."""
+        fd, name = tempfile.mkstemp(prefix="armscale-", suffix=".json")
+        with os.fdopen(fd, "w") as f:
+            f.write(self.config.model_dump_json())
+        return Path(name)
+
+    def _open_router(self) -> None:
+        listen = self.config.supervisor.router_listen
+        if not listen:
+            log.info("no router_listen: services use an external Zenoh router")
+            return
+        try:
+            self._router = open_session(ZenohSettings(mode="router", connect=[], listen=listen))
+        except ZenohUnavailable as e:
+            where = ", ".join(listen)
+            reason = _short_zenoh_error(e.__cause__ or e)
+            raise RouterUnavailable(
+                f"cannot start the Zenoh router on {where}: {reason} (is another `armscale up` or zenohd "
+                "running? change supervisor.router_listen, or empty it to use an external router)"
+            ) from e
+        log.info("Zenoh router listening on %s", ", ".join(listen))
+
+    def _spawn(self, child: _Child) -> None:
+        """Start one service; caller holds _lock. Its own session keeps terminal signals away from it."""
+        assert self._config_file is not None
+        module = SERVICE_MODULES[child.service]
+        process = subprocess.Popen(
+            [sys.executable, "-m", module, "--config", str(self._config_file)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, errors="replace",
+            start_new_session=True, env=self._env,
+        )
+        child.process = process
+        child.started_at = time.monotonic()
+        child.restart_at = None
+        child.reader = threading.Thread(
+            target=self._read_output, args=(child.service, process), name=f"supervisor-{child.service}", daemon=True
+        )
+        child.reader.start()
+        log.info("started %s (pid %d, python -m %s)", child.service, process.pid, module)
+
+    def _read_output(self, service: str, process: subprocess.Popen[str]) -> None:
+        """Forward one process's output; keeps draining even if the sink fails, or the child would block."""
+        assert process.stdout is not None
+        prefix = f"[{service}] "
+        with process.stdout as stream:
+            for line in stream:
+                text = prefix + (line if line.endswith("\n") else line + "\n")
+                try:
+                    with self._sink_lock:
+                        self._sink(text)
+                except Exception:  # a broken sink must not wedge the child on a full pipe
+                    pass
+
+    # ----------------------------------------------------------------------------------------------
+    # Monitoring and restarts
+
+    def _monitor_loop(self) -> None:
+        while not self._stopping.wait(POLL_S):
+            try:
+                self._check_children()
+            except Exception:  # a bug here must not silently end all restarts
+                log.exception("monitor error")
+
+    def _check_children(self) -> None:
+        with self._lock:
+            if self._stopping.is_set():
+                return
+            now = time.monotonic()
+            for child in self._children.values():
+                if child.gave_up:
+                    continue
+                if child.process is not None and child.restart_at is None:
+                    code = child.process.poll()
+                    if code is not None:
+                        self._on_exit(child, code, now)
+                elif child.restart_at is not None and now >= child.restart_at:
+                    try:
+                        self._spawn(child)
+                    except OSError as e:
+                        log.error("cannot restart %s: %s", child.service, e)
+                        self._schedule_restart(child, now)
+                    else:
+                        child.restarts += 1
+            if self._children and all(child.gave_up for child in self._children.values()):
+                self._finished.set()
+
+    def _on_exit(self, child: _Child, code: int, now: float) -> None:
+        uptime = now - child.started_at
+        if uptime >= STABLE_AFTER_S:  # it ran fine for a while: this crash is not part of a crash loop
+            child.backoff_s = self.config.supervisor.restart_backoff_s
+            child.config_failures = 0
+        child.config_failures = child.config_failures + 1 if code == EXIT_CONFIG else 0
+        what = f"{child.service} {_describe_exit(code)} after {uptime:.1f} s"
+        if child.config_failures >= CONFIG_FAILURES_TO_GIVE_UP:
+            child.gave_up = True
+            child.restart_at = None
+            log.error(
+                "%s (bad config or unreachable Zenoh) %d times in a row; not restarting it",
+                what, child.config_failures,
+            )
+            return
+        delay = self._schedule_restart(child, now)
+        hint = " (bad config or unreachable Zenoh)" if code == EXIT_CONFIG else ""
+        log.warning("%s%s; restarting in %.2f s (restart #%d)", what, hint, delay, child.restarts + 1)
+
+    def _schedule_restart(self, child: _Child, now: float) -> float:
+        settings = self.config.supervisor
+        delay = min(child.backoff_s, settings.restart_backoff_max_s)
+        child.backoff_s = min(child.backoff_s * 2, settings.restart_backoff_max_s)
+        child.restart_at = now + delay
+        return delay
+
+    # ----------------------------------------------------------------------------------------------
+    # Shutdown
+
+    def _alive(self, child: _Child) -> bool:
+        """Caller holds _lock; polling reaps, which is why it happens only under the lock."""
+        return child.process is not None and child.process.poll() is None
+
+    def _signal(self, child: _Child, sig: signal.Signals) -> None:
+        """SIGTERM goes to the service alone (it cleans up its own helpers); SIGKILL to its whole group.
+
+        Under _lock and only while the child is unreaped, so its pid — and process group id — cannot
+        have been reused by an unrelated process.
+        """
+        with self._lock:
+            if not self._alive(child):
+                return
+            assert child.process is not None
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                if sig == signal.SIGKILL:
+                    os.killpg(child.process.pid, sig)
+                else:
+                    child.process.send_signal(sig)
+
+    def _wait_all(self, children: list[_Child], until: float) -> list[_Child]:
+        """Poll until all have exited or ``until``; the ones still alive."""
+        while True:
+            with self._lock:
+                alive = [child for child in children if self._alive(child)]
+            if not alive or time.monotonic() >= until:
+                return alive
+            time.sleep(0.02)
+
+    def _stop_children(self, deadline: float) -> None:
+        grace_max = self.config.supervisor.stop_timeout_s
+        for index, phase in enumerate(STOP_PHASES):
+            with self._lock:
+                children = [self._children[name] for name in phase if name in self._children]
+                running = [child for child in children if self._alive(child)]
+            if not running:
+                continue
+            # Share what is left of the budget with the phases still to come, so a stuck controller
+            # cannot eat the gateway's chance to make the arm safe.
+            phases_left = len(STOP_PHASES) - index
+            share = (deadline - time.monotonic()) / phases_left - KILL_WAIT_S
+            grace = max(0.0, min(grace_max, share))
+            for child in running:
+                self._signal(child, signal.SIGTERM)
+            stubborn = self._wait_all(running, time.monotonic() + grace)
+            for child in stubborn:
+                log.warning("%s did not stop within %.1f s of SIGTERM; SIGKILL", child.service, grace)
+                self._signal(child, signal.SIGKILL)
+            self._wait_all(stubborn, time.monotonic() + KILL_WAIT_S)
+            for child in running:
+                assert child.process is not None
+                code = child.process.returncode
+                if code is None:
+                    log.error("%s (pid %d) could not be reaped", child.service, child.process.pid)
+                else:
+                    log.info("%s %s", child.service, _describe_exit(code))
+
+    def _join_readers(self, until: float) -> None:
+        with self._lock:
+            readers = [child.reader for child in self._children.values() if child.reader is not None]
+        for reader in readers:
+            if reader is not threading.current_thread():
+                reader.join(timeout=max(0.0, until - time.monotonic()))
+
+    def _close_router(self) -> None:
+        if self._router is None:
+            return
+        router, self._router = self._router, None
+        try:
+            router.close()
+        except Exception as e:  # closing is best effort: the process is going away
+            log.warning("closing the Zenoh router: %s", _short_zenoh_error(e))
+
+    def _remove_config_file(self) -> None:
+        if self._config_file is not None:
+            with contextlib.suppress(OSError):
+                self._config_file.unlink()
+            self._config_file = None

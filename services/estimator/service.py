@@ -1,0 +1,103 @@
+"""The estimator process: SMO + EKF + mass, one update per ``joint_state``.
+
+Publishes ``estimate/state`` (for the controller) and ``estimate/mass`` (for the reporter) for
+every sample. A gap in the sample sequence longer than RESET_GAP_SAMPLES, or a sequence that goes
+backwards (the gateway restarted), re-initialises the estimator from the next sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from gateway.sim.plant import JointSample
+from services.estimator.core import EstimatorTick, MassEstimator
+from services.estimator.mass import GraspPoint
+from shared.keys import Keys
+from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
+from shared.schemas.estimate import MassEstimate, StateEstimate
+from shared.schemas.joint_state import JointState
+from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
+
+SERVICE = "estimator"
+RESET_GAP_SAMPLES = 25
+"""Samples missed (100 ms at 250 Hz) after which the observers restart rather than integrate across."""
+
+
+class EstimatorService:
+    def __init__(self, context: ServiceContext) -> None:
+        session, config, profile, robot, log = (
+            context.session, context.config, context.profile, context.robot, context.log
+        )
+        self.session = session
+        self.config = config
+        self.robot = robot
+        self.log = log
+        self.keys = Keys(config.robot)
+        self.estimator = MassEstimator(
+            robot, profile.smo_lambda, profile.smo_alpha,
+            GraspPoint(profile.grasp_frame, np.array(profile.grasp_offset)),
+            config.estimator, 1.0 / config.gateway.plant.sample_rate_hz, np.array(profile.grasp_pose),
+        )
+        self.inbox = Inbox(maxsize=64)
+        self.rejects = RejectCounter(log)
+        self._last_seq: int | None = None
+        self.resets = 0
+
+    def run(self, stop: StopFlag) -> int:
+        keys = self.keys
+        state_pub = self.session.declare_publisher(keys.estimate_state)
+        mass_pub = self.session.declare_publisher(keys.estimate_mass)
+        subscriber = self.session.declare_subscriber(keys.joint_state, self.inbox.callback(keys.joint_state))
+        token = self.session.liveliness().declare_token(keys.alive(SERVICE))
+        self.log.info("method %s on %s", self.config.estimator.method, self.config.robot)
+        try:
+            while not stop.stopped:
+                item = self.inbox.get(timeout_s=0.1)
+                if item is None:
+                    continue
+                try:
+                    message = decode(item[1], JointState, self.robot.n)
+                except DecodeError as e:
+                    self.rejects.reject(item[0], e)
+                    continue
+                tick = self._step(message)
+                state_pub.put(encode(StateEstimate(
+                    stamp=message.stamp, seq=message.seq, q=tick.q_ekf.tolist(), v=tick.v_ekf.tolist(),
+                    payload_mass_kg=tick.confident_mass_kg,
+                )))
+                mass_pub.put(encode(MassEstimate(
+                    stamp=message.stamp, seq=message.seq, mass_kg=tick.mass_kg,
+                    std_kg=tick.std_kg if np.isfinite(tick.std_kg) else None, reason=tick.reason,
+                    method=self.config.estimator.method,
+                )))
+        finally:
+            self.log.info("stopping: %d resets, %d rejected, %d dropped", self.resets, self.rejects.total,
+                          self.inbox.overflows)
+            token.undeclare()
+            subscriber.undeclare()
+            mass_pub.undeclare()
+            state_pub.undeclare()
+        return EXIT_OK
+
+    def _step(self, message: JointState) -> EstimatorTick:
+        sample = JointSample(
+            message.stamp, message.seq, np.array(message.q), np.array(message.tau), np.zeros(self.robot.n, bool)
+        )
+        last = self._last_seq
+        self._last_seq = message.seq
+        if last is None or message.seq <= last or message.seq - last > RESET_GAP_SAMPLES:
+            if last is not None:
+                self.log.warning("sample %d after %d: re-initialising from this sample", message.seq, last)
+            self.resets += 1
+            return self.estimator.reset(sample)
+        return self.estimator.update(sample)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main(SERVICE, __doc__, EstimatorService, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,97 @@
+"""From per-sample estimates to the report other subsystems ask for.
+
+States:
+
+* ``settled``: the arm is still and, over the last ``settle_window_s``, every estimate stayed within
+  2σ (σ the newest estimate's, floored at 1 g) of the window's mean. The value is the newest.
+* ``no_object``: settled at a mass within max(no_object_kg, 3σ) of zero.
+* ``estimating``: still, or between valid estimates, but not settled yet.
+* ``moving``: the arm moves; ``mass_kg`` is the last settled value if there is one (``from_settled``).
+* ``invalid``: nothing usable: no estimate yet, a stale estimator, or a pose where the weight
+  cannot be felt (``ill_conditioned``).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+from deploy.config import ReporterConfig
+from shared.schemas.estimate import MassEstimate
+from shared.schemas.report import MassReport, ReportState
+
+STD_FLOOR_KG = 0.001
+
+
+@dataclass
+class _Settled:
+    mass_kg: float
+    std_kg: float | None
+    stamp: float
+
+
+class Reporter:
+    def __init__(self, robot: str, config: ReporterConfig) -> None:
+        self.robot = robot
+        self.config = config
+        self._window: deque[tuple[float, float]] = deque()
+        self._latest: MassEstimate | None = None
+        self._latest_wall: float | None = None
+        self._state: ReportState = "invalid"
+        self._settled: _Settled | None = None
+
+    def update(self, estimate: MassEstimate, wall_time: float) -> None:
+        if self._latest is not None and estimate.stamp < self._latest.stamp:
+            self._window.clear()  # the gateway restarted: its clock began again
+        self._latest, self._latest_wall = estimate, wall_time
+        reason = estimate.reason
+        if reason == "moving":
+            self._window.clear()
+            self._state = "moving"
+        elif reason == "still" and estimate.mass_kg is not None:
+            self._state = self._still(estimate)
+        elif reason in ("ill_conditioned", "theta_threshold", "speed_gate"):
+            self._window.clear()
+            self._state = "moving" if reason == "speed_gate" else "invalid"
+        else:
+            self._state = "estimating"
+
+    def _still(self, estimate: MassEstimate) -> ReportState:
+        assert estimate.mass_kg is not None
+        window = self._window
+        window.append((estimate.stamp, estimate.mass_kg))
+        while window and window[0][0] < estimate.stamp - self.config.settle_window_s:
+            window.popleft()
+        span = window[-1][0] - window[0][0]
+        masses = [m for _, m in window]
+        mean = sum(masses) / len(masses)
+        sigma = max(estimate.std_kg or 0.0, STD_FLOOR_KG)
+        stable = span >= 0.98 * self.config.settle_window_s and all(abs(m - mean) <= 2 * sigma for m in masses)
+        if not stable:
+            return "estimating"
+        self._settled = _Settled(estimate.mass_kg, estimate.std_kg, estimate.stamp)
+        if abs(estimate.mass_kg) <= max(self.config.no_object_kg, 3 * sigma):
+            return "no_object"
+        return "settled"
+
+    def report(self, wall_time: float) -> MassReport:
+        latest = self._latest
+        stale = latest is None or self._latest_wall is None or wall_time - self._latest_wall > self.config.stale_after_s
+        state: ReportState = "invalid" if stale else self._state
+        settled = self._settled
+        use_settled = settled is not None and state in ("moving", "settled", "no_object", "invalid")
+        if use_settled and settled is not None:
+            mass, std = settled.mass_kg, settled.std_kg
+        else:
+            mass = latest.mass_kg if latest is not None else None
+            std = latest.std_kg if latest is not None else None
+        return MassReport(
+            robot=self.robot,
+            stamp=latest.stamp if latest is not None else 0.0,
+            state=state,
+            mass_kg=mass,
+            std_kg=std,
+            from_settled=use_settled and state != "settled" and state != "no_object",
+            settled_stamp=settled.stamp if settled is not None else None,
+            estimate_reason=latest.reason if latest is not None else "none",
+        )

@@ -1,0 +1,80 @@
+"""The reporter process: turns ``estimate/mass`` into the ``mass`` report, published and queryable.
+
+The report is published at ``publish_rate_hz`` and at once whenever its state changes, and any
+subsystem can query ``armscale/<robot>/mass`` at any moment for the latest one.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import zenoh
+
+from services.reporter.reporter import Reporter
+from shared.keys import Keys
+from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
+from shared.schemas.estimate import MassEstimate
+from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
+
+SERVICE = "reporter"
+QUERY_POLL_S = 0.01
+"""Longest a query waits in the queue before the main loop answers it, s."""
+
+
+class ReporterService:
+    def __init__(self, context: ServiceContext) -> None:
+        self.session = context.session
+        self.config = context.config
+        self.log = context.log
+        self.keys = Keys(context.config.robot)
+        self.reporter = Reporter(context.config.robot, context.config.reporter)
+        self.inbox = Inbox(maxsize=1024)
+        self.rejects = RejectCounter(self.log)
+        self.queries_answered = 0
+
+    def run(self, stop: StopFlag) -> int:
+        keys = self.keys
+        publisher = self.session.declare_publisher(keys.mass)
+        subscriber = self.session.declare_subscriber(keys.estimate_mass, self.inbox.callback(keys.estimate_mass))
+        queryable = self.session.declare_queryable(keys.mass, zenoh.handlers.FifoChannel(64))
+        token = self.session.liveliness().declare_token(keys.alive(SERVICE))
+        period = 1.0 / self.config.reporter.publish_rate_hz
+        next_publish = time.monotonic()
+        last_state = None
+        try:
+            while not stop.stopped:
+                item = self.inbox.get(timeout_s=QUERY_POLL_S)
+                now = time.monotonic()
+                if item is not None:
+                    try:
+                        self.reporter.update(decode(item[1], MassEstimate), now)
+                    except DecodeError as e:
+                        self.rejects.reject(item[0], e)
+                report = self.reporter.report(now)
+                if now >= next_publish or report.state != last_state:
+                    publisher.put(encode(report))
+                    next_publish = now + period
+                    last_state = report.state
+                self._answer_queries(queryable, report)
+        finally:
+            self.log.info("stopping: %d queries answered, %d rejected", self.queries_answered, self.rejects.total)
+            token.undeclare()
+            queryable.undeclare()
+            subscriber.undeclare()
+            publisher.undeclare()
+        return EXIT_OK
+
+    def _answer_queries(self, queryable: zenoh.Queryable, report: object) -> None:
+        while (query := queryable.try_recv()) is not None:
+            query.reply(self.keys.mass, encode(report))
+            query.drop()
+            self.queries_answered += 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main(SERVICE, __doc__, ReporterService, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

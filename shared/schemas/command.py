@@ -1,0 +1,18 @@
+"""``torque_command``: the controller's torque, stamped with the sample it answers."""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from shared.schemas.base import WireMessage, check_joint_count, joint_field
+
+
+class TorqueCommand(WireMessage):
+    """A torque for every joint, computed from the joint_state with ``answers_seq``."""
+
+    KEY = "torque_command"
+    answers_stamp: float = Field(ge=0, description="stamp of the joint_state this command answers, s.")
+    answers_seq: int = Field(ge=0, description="seq of the joint_state this command answers.")
+    tau: list[float] = joint_field("Joint torques, N·m.")
+
+    _lengths = field_validator("tau")(check_joint_count)

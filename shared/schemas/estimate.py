@@ -1,0 +1,37 @@
+"""``estimate/state`` and ``estimate/mass``: the estimator's per-sample outputs."""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from shared.schemas.base import WireMessage, check_joint_count, joint_field
+
+
+class StateEstimate(WireMessage):
+    """The EKF's joint state for the controller, one per joint_state."""
+
+    KEY = "estimate/state"
+    stamp: float = Field(ge=0, description="stamp of the joint_state it was computed from, s.")
+    seq: int = Field(ge=0, description="seq of the joint_state it was computed from.")
+    q: list[float] = joint_field("EKF joint positions, rad.")
+    v: list[float] = joint_field("EKF joint velocities, rad/s.")
+    payload_mass_kg: float = Field(
+        ge=0, le=100, description="Mass the arm is confidently known to carry (0 if none yet), kg."
+    )
+
+    _lengths = field_validator("q", "v")(check_joint_count)
+
+
+class MassEstimate(WireMessage):
+    """The estimator's mass for one sample, with why it is (or is not) valid."""
+
+    KEY = "estimate/mass"
+    stamp: float = Field(ge=0, description="stamp of the joint_state it was computed from, s.")
+    seq: int = Field(ge=0, description="seq of the joint_state it was computed from.")
+    mass_kg: float | None = Field(ge=-100, le=100, description="Mass estimate, kg; null while there is none.")
+    std_kg: float | None = Field(ge=0, le=100, description="Its standard deviation, kg; null when unknown.")
+    reason: str = Field(
+        min_length=1, max_length=32,
+        description="still | moving (valid); settling | uncertain | ill_conditioned | speed_gate | theta_threshold.",
+    )
+    method: str = Field(min_length=1, max_length=16, description="Estimation method (lsq, smo, paper).")

@@ -1,0 +1,27 @@
+"""``joint_state``: what the gateway measured, and the torque it actually applied."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, field_validator
+
+from shared.schemas.base import WireMessage, check_joint_count, joint_field
+
+
+class JointState(WireMessage):
+    """One gateway sample, published at the sample rate (250 Hz by default)."""
+
+    KEY = "joint_state"
+    stamp: float = Field(ge=0, description="Monotonic sample time on the gateway's clock, s.")
+    seq: int = Field(ge=0, description="Sample number since the gateway started, +1 per sample.")
+    q: list[float] = joint_field("Measured joint positions, rad.")
+    tau: list[float] = joint_field(
+        "Torque actually applied during the interval that ends at this sample (after clamping and "
+        "quantization; Present Current on Dynamixel), N·m."
+    )
+    safe_state: Literal["active", "hold", "damp", "torque_off"] = Field(
+        default="active", description="Whether the gateway follows commands (active) or holds the arm itself."
+    )
+
+    _lengths = field_validator("q", "tau")(check_joint_count)

@@ -1,0 +1,29 @@
+"""``mass``: the reporter's answer to "what is in the gripper and how heavy is it?"."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from shared.schemas.base import WireMessage
+
+ReportState = Literal["settled", "estimating", "moving", "no_object", "invalid"]
+
+
+class MassReport(WireMessage):
+    """The latest report; published on change and answered on query."""
+
+    KEY = "mass"
+    robot: str = Field(min_length=1, max_length=64, description="Robot name (the <robot> key segment).")
+    stamp: float = Field(ge=0, description="stamp of the newest estimate behind this report, s (gateway clock).")
+    state: ReportState = Field(
+        description="settled: stable within its σ, arm still. estimating: still, not stable yet. moving: the "
+        "arm moves (mass_kg is the last settled value if any). no_object: settled near zero. invalid: no usable "
+        "estimate (no data, stale estimator, or a pose where the weight cannot be felt)."
+    )
+    mass_kg: float | None = Field(ge=-100, le=100, description="Mass, kg; null if there is none.")
+    std_kg: float | None = Field(ge=0, le=100, description="Standard deviation of mass_kg, kg; null if unknown.")
+    from_settled: bool = Field(description="True when mass_kg is the last settled value, kept through motion.")
+    settled_stamp: float | None = Field(ge=0, description="stamp at which that value settled, s; null if never.")
+    estimate_reason: str = Field(max_length=32, description="reason of the newest estimate/mass behind it.")

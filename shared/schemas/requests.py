@@ -1,0 +1,27 @@
+"""``goal`` and ``sim/payload``: requests from other subsystems."""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from shared.schemas.base import WireMessage, check_joint_count, joint_field
+
+
+class Goal(WireMessage):
+    """Move the arm to ``q`` on a quintic trajectory (mean speed from the controller's config)."""
+
+    KEY = "goal"
+    q: list[float] = joint_field("Goal joint positions, rad.")
+
+    _lengths = field_validator("q")(check_joint_count)
+
+
+class SimPayload(WireMessage):
+    """Sim gateway only: attach an object of ``mass_kg`` to the grasp frame (a grasp); 0 releases."""
+
+    KEY = "sim/payload"
+    mass_kg: float = Field(ge=0, le=100, description="Object mass, kg; 0 releases the object.")
+    com_offset: list[float] | None = Field(
+        default=None, min_length=3, max_length=3,
+        description="Object CoM in the grasp frame, m; default: the robot profile's grasp point.",
+    )

@@ -1,0 +1,140 @@
+"""What every armscale process shares: logging, signals, an inbox fed by Zenoh callbacks.
+
+Zenoh callbacks only append to an :class:`Inbox` (never call Zenoh, never block); each service's
+main loop takes from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import queue
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Protocol
+
+import zenoh
+
+if TYPE_CHECKING:
+    from deploy.config import DeploymentConfig
+    from shared.profiles import RobotProfile
+    from shared.robot_model import RobotModel
+
+EXIT_OK = 0
+EXIT_CONFIG = 2
+
+
+def configure_logging(service: str, level: int = logging.INFO) -> logging.Logger:
+    """Every line carries the service name (the supervisor adds its own prefix on top)."""
+    logging.basicConfig(
+        level=level, stream=sys.stderr, force=True,
+        format=f"%(asctime)s.%(msecs)03d {service} %(levelname)s %(message)s", datefmt="%H:%M:%S",
+    )
+    return logging.getLogger(service)
+
+
+class StopFlag:
+    """Set by SIGINT/SIGTERM; services poll it between messages."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+
+    def install(self) -> StopFlag:
+        def handler(signum: int, frame: FrameType | None) -> None:
+            self.event.set()
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+        return self
+
+    @property
+    def stopped(self) -> bool:
+        return self.event.is_set()
+
+
+class Inbox:
+    """A bounded FIFO of (key, payload bytes) filled from Zenoh callbacks.
+
+    When full, the oldest message is dropped and counted: a slow consumer must never block the
+    Zenoh thread, and the newest data is the one that matters for control.
+    """
+
+    def __init__(self, maxsize: int = 1024) -> None:
+        self._queue: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize)
+        self.overflows = 0
+
+    def callback(self, key: str) -> Callable[[zenoh.Sample], None]:
+        def on_sample(sample: zenoh.Sample) -> None:
+            item = (key, bytes(sample.payload.to_bytes()))
+            while True:
+                try:
+                    self._queue.put_nowait(item)
+                    return
+                except queue.Full:
+                    try:
+                        self._queue.get_nowait()
+                        self.overflows += 1
+                    except queue.Empty:
+                        pass
+
+        return on_sample
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        try:
+            return self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+
+class Service(Protocol):
+    """A process body: runs until ``stop`` is set, then undeclares what it declared."""
+
+    def run(self, stop: StopFlag) -> int: ...
+
+
+@dataclass(frozen=True)
+class ServiceContext:
+    """What a service is built from: its session, the deployment, and the robot it serves."""
+
+    session: zenoh.Session
+    config: DeploymentConfig
+    profile: RobotProfile
+    robot: RobotModel
+    log: logging.Logger
+
+
+def service_main(name: str, description: str | None, build: Callable[[ServiceContext], Service],
+                 argv: Sequence[str] | None = None) -> int:
+    """The thin ``main``: parse ``--config``, validate, join Zenoh, run, close.
+
+    Exit code 2, with one log line, for a bad configuration or an unreachable Zenoh network.
+    """
+    from deploy.config import ConfigError, load_config
+    from shared.profiles import ProfileError, load_profile, load_robot
+    from shared.robot_model import RobotModelError
+    from shared.zenoh_session import ZenohUnavailable, open_session
+
+    parser = argparse.ArgumentParser(prog=f"armscale-{name}", description=description)
+    parser.add_argument("--config", type=Path, help="deployment file (TOML or JSON); default: embedded")
+    args = parser.parse_args(argv)
+    log = configure_logging(name)
+    try:
+        config = load_config(args.config)
+        profile = load_profile(config.robot)
+        robot = load_robot(profile)
+    except (ConfigError, ProfileError, RobotModelError) as e:
+        log.error("bad configuration: %s", e)
+        return EXIT_CONFIG
+    stop = StopFlag().install()
+    try:
+        session = open_session(config.zenoh)
+    except ZenohUnavailable as e:
+        log.error("%s", e)
+        return EXIT_CONFIG
+    with session:
+        return build(ServiceContext(session, config, profile, robot, log)).run(stop)
