@@ -122,7 +122,7 @@ def _up(args: argparse.Namespace) -> int:
     from deploy.config import ConfigError, load_config
     from deploy.supervisor import Supervisor
     from shared.service import configure_logging
-    from shared.zenoh_session import ZenohUnavailable
+    from shared.zenoh_session import ZenohUnavailableError
 
     try:
         config = load_config(args.config)
@@ -131,7 +131,7 @@ def _up(args: argparse.Namespace) -> int:
     configure_logging("supervisor")
     try:
         return Supervisor(config, config_path=args.config).run_until_signal()
-    except ZenohUnavailable as e:
+    except ZenohUnavailableError as e:
         raise UsageError(str(e)) from e
 
 

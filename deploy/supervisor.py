@@ -37,7 +37,7 @@ import zenoh
 
 from deploy.config import DeploymentConfig
 from shared.service import EXIT_CONFIG, EXIT_OK, StopFlag
-from shared.zenoh_session import ZenohSettings, ZenohUnavailable, open_session
+from shared.zenoh_session import ZenohSettings, ZenohUnavailableError, open_session
 
 #: service -> module run as ``python -m <module> --config FILE``. Tests may point entries at fakes.
 SERVICE_MODULES: dict[str, str] = {
@@ -71,7 +71,7 @@ log = logging.getLogger("supervisor")
 LogSink = Callable[[str], object]
 
 
-class RouterUnavailable(ZenohUnavailable):
+class RouterUnavailableError(ZenohUnavailableError):
     """The supervisor's own Zenoh router could not listen (usually: the port is taken)."""
 
 
@@ -152,7 +152,7 @@ class Supervisor:
     def start(self) -> None:
         """Open the router, then start the services in START_ORDER; on any failure nothing is left running."""
         with self._lock:
-            if self._started:
+            if self._started or self._stopping.is_set():
                 raise RuntimeError("a Supervisor starts once; make a new one")
             self._started = True
         try:
@@ -179,6 +179,8 @@ class Supervisor:
                 return
             self._stopped = True
             deadline = time.monotonic() + STOP_BUDGET_S
+            with self._lock:  # a start that failed early has nothing to report stopping
+                ran = self._router is not None or any(c.process is not None for c in self._children.values())
             try:
                 if self._monitor is not None and self._monitor is not threading.current_thread():
                     self._monitor.join(timeout=1.0)
@@ -188,7 +190,8 @@ class Supervisor:
                 self._close_router()
                 self._remove_config_file()
                 self._finished.set()
-                log.info("stopped")
+                if ran:
+                    log.info("stopped")
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until stopped, or until every service has been given up on; False on timeout.
@@ -242,6 +245,7 @@ class Supervisor:
             return {name: child.process.pid if self._alive(child) else None for name, child in self._children.items()}
 
     def is_running(self, service: str) -> bool:
+        """Polls rather than trusting the monitor's last look, so a just-killed child reads as down."""
         with self._lock:
             child = self._children.get(service)
             return child is not None and self._alive(child)
@@ -272,10 +276,10 @@ class Supervisor:
             return
         try:
             self._router = open_session(ZenohSettings(mode="router", connect=[], listen=listen))
-        except ZenohUnavailable as e:
+        except ZenohUnavailableError as e:
             where = ", ".join(listen)
             reason = _short_zenoh_error(e.__cause__ or e)
-            raise RouterUnavailable(
+            raise RouterUnavailableError(
                 f"cannot start the Zenoh router on {where}: {reason} (is another `armscale up` or zenohd "
                 "running? change supervisor.router_listen, or empty it to use an external router)"
             ) from e

@@ -117,7 +117,7 @@ def service_main(name: str, description: str | None, build: Callable[[ServiceCon
     from deploy.config import ConfigError, load_config
     from shared.profiles import ProfileError, load_profile, load_robot
     from shared.robot_model import RobotModelError
-    from shared.zenoh_session import ZenohUnavailable, open_session
+    from shared.zenoh_session import ZenohUnavailableError, open_session
 
     parser = argparse.ArgumentParser(prog=f"armscale-{name}", description=description)
     parser.add_argument("--config", type=Path, help="deployment file (TOML or JSON); default: embedded")
@@ -133,7 +133,7 @@ def service_main(name: str, description: str | None, build: Callable[[ServiceCon
     stop = StopFlag().install()
     try:
         session = open_session(config.zenoh)
-    except ZenohUnavailable as e:
+    except ZenohUnavailableError as e:
         log.error("%s", e)
         return EXIT_CONFIG
     with session:

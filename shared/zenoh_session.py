@@ -47,17 +47,17 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return config
 
 
-class ZenohUnavailable(RuntimeError):
+class ZenohUnavailableError(RuntimeError):
     """The Zenoh network could not be joined."""
 
 
 def open_session(settings: ZenohSettings) -> zenoh.Session:
-    """Open a session, or raise ZenohUnavailable with what to check."""
+    """Open a session, or raise ZenohUnavailableError with what to check."""
     try:
         return zenoh.open(zenoh_config(settings))
     except Exception as e:  # zenoh raises its own ZError for every failure
         where = ", ".join(settings.connect or settings.listen) or "(no endpoint)"
-        raise ZenohUnavailable(
+        raise ZenohUnavailableError(
             f"cannot join Zenoh at {where} in {settings.mode} mode: {e} "
             "(is `armscale up` or the zenohd router running, and is the endpoint right?)"
         ) from e

@@ -1,0 +1,167 @@
+"""``armscale demo``: the whole stack in processes, driven the way another subsystem drives it.
+
+The supervisor starts gateway (sim), estimator, reporter and controller; this process then puts
+the paper's grasp goal, watches the arm and the estimate, queries ``mass`` and compares it with
+the true mass, writes a plot and stops the stack.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from deploy.client import SERVICES, StackClient
+from deploy.config import DeploymentConfig
+from deploy.simulate import Trace, summarize
+from deploy.supervisor import Supervisor
+from shared.keys import Keys
+from shared.profiles import load_profile
+from shared.schemas.codec import DecodeError, decode
+from shared.schemas.estimate import MassEstimate, StateEstimate
+from shared.schemas.joint_state import JointState
+from shared.schemas.report import MassReport
+from shared.zenoh_session import open_session
+
+SMOOTHING_S = 0.2
+"""The demo only sees measured positions; a 0.2 s moving average makes ±2 counts of noise ~0.3 mrad,
+well inside the 5 mrad rest band of ``summarize``."""
+
+
+@dataclass
+class DemoOptions:
+    mass_kg: float = 0.25
+    max_wait_s: float = 40.0
+    settled_for_s: float = 1.0
+    plot: Path | None = None
+    live: bool = True
+
+
+@dataclass
+class _Recorder:
+    """Collects the streams from Zenoh callbacks (append only, no Zenoh calls, no blocking)."""
+
+    n: int
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    joint: list[JointState] = field(default_factory=list)
+    state: dict[int, StateEstimate] = field(default_factory=dict)
+    mass: dict[int, MassEstimate] = field(default_factory=dict)
+    report: MassReport | None = None
+
+    def on(self, cls: type, store: str):
+        def callback(sample) -> None:
+            try:
+                message = decode(bytes(sample.payload.to_bytes()), cls, self.n)
+            except DecodeError:
+                return
+            with self.lock:
+                target = getattr(self, store)
+                if isinstance(target, list):
+                    target.append(message)
+                elif isinstance(target, dict):
+                    target[message.seq] = message
+                else:
+                    setattr(self, store, message)
+
+        return callback
+
+
+def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object]:
+    """Run the demo and return its summary (the fields of ``armscale simulate --json``)."""
+    profile = load_profile(config.robot)
+    config = config.model_copy(deep=True)
+    config.gateway.initial_payload_kg = options.mass_kg
+    keys = Keys(config.robot)
+    n = len(profile.grasp_pose)
+    recorder = _Recorder(n)
+    with Supervisor(config) as _supervisor, open_session(config.zenoh) as session:
+        client = StackClient(session, config.robot)
+        client.wait_for(SERVICES, timeout_s=30.0)
+        subscribers = [
+            session.declare_subscriber(keys.joint_state, recorder.on(JointState, "joint")),
+            session.declare_subscriber(keys.estimate_state, recorder.on(StateEstimate, "state")),
+            session.declare_subscriber(keys.estimate_mass, recorder.on(MassEstimate, "mass")),
+            session.declare_subscriber(keys.mass, recorder.on(MassReport, "report")),
+        ]
+        client.put_goal(list(profile.grasp_pose))
+        _watch(recorder, options)
+        final = client.query_mass()
+        for subscriber in subscribers:
+            subscriber.undeclare()
+    trace = _trace(recorder)
+    summary = summarize(trace, options.mass_kg)
+    summary.update(
+        estimated_mass_kg=final.mass_kg,
+        std_kg=final.std_kg,
+        error_pct=None if final.mass_kg is None or options.mass_kg <= 0
+        else round(100.0 * (final.mass_kg - options.mass_kg) / options.mass_kg, 5),
+        report_state=final.state,
+        method=config.estimator.method,
+        robot=config.robot,
+        samples=len(trace.t),
+    )
+    if options.plot is not None:
+        from deploy.plot import plot_trace
+
+        plot_trace(trace, summary, options.mass_kg, config.estimator.method,
+                   f"armscale demo: {config.robot}, {options.mass_kg} kg, over Zenoh", options.plot)
+    return summary
+
+
+def _watch(recorder: _Recorder, options: DemoOptions) -> None:
+    """Until the report has been settled for ``settled_for_s`` of arm time, or ``max_wait_s``."""
+    deadline = time.monotonic() + options.max_wait_s
+    settled_since: float | None = None
+    while time.monotonic() < deadline:
+        time.sleep(0.25)
+        with recorder.lock:
+            report = recorder.report
+            joint = recorder.joint[-1] if recorder.joint else None
+        if report is None or joint is None:
+            continue
+        if options.live:
+            mass = "—" if report.mass_kg is None else f"{report.mass_kg:.4f} kg"
+            std = "" if report.std_kg is None else f" ± {report.std_kg:.4f}"
+            sys.stderr.write(f"\r  t {joint.stamp:6.2f} s   {report.state:<10}  mass {mass}{std}      ")
+            sys.stderr.flush()
+        if report.state == "settled":
+            settled_since = report.stamp if settled_since is None else settled_since
+            if report.stamp - settled_since >= options.settled_for_s:
+                break
+        else:
+            settled_since = None
+    if options.live:
+        sys.stderr.write("\n")
+
+
+def _trace(recorder: _Recorder) -> Trace:
+    with recorder.lock:
+        joints = list(recorder.joint)
+        states, masses = dict(recorder.state), dict(recorder.mass)
+    trace = Trace()
+    if not joints:
+        return trace
+    q = np.array([j.q for j in joints])
+    window = max(1, round(SMOOTHING_S / max(joints[1].stamp - joints[0].stamp, 1e-3))) if len(joints) > 1 else 1
+    # Trailing mean over the last `window` samples (fewer at the start), no edge effects at the end.
+    sums = np.cumsum(np.vstack([np.zeros(q.shape[1]), q]), axis=0)
+    starts = np.maximum(np.arange(len(q)) + 1 - window, 0)
+    ends = np.arange(len(q)) + 1
+    smoothed = (sums[ends] - sums[starts]) / (ends - starts)[:, np.newaxis]
+    for i, joint in enumerate(joints):
+        estimate = masses.get(joint.seq)
+        state = states.get(joint.seq)
+        trace.t.append(joint.stamp)
+        trace.q_measured.append(q[i])
+        trace.q_true.append(smoothed[i])
+        if state is not None:
+            trace.q_ekf.append(np.array(state.q))
+        trace.mass.append(math.nan if estimate is None or estimate.mass_kg is None else estimate.mass_kg)
+        trace.std.append(math.inf if estimate is None or estimate.std_kg is None else estimate.std_kg)
+        trace.reason.append("none" if estimate is None else estimate.reason)
+    return trace

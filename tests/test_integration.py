@@ -1,0 +1,175 @@
+"""The distributed stack in real processes over loopback Zenoh, a free port per test."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import pytest
+import zenoh
+
+from deploy.client import SERVICES, StackClient
+from deploy.config import DeploymentConfig, load_config
+from deploy.demo import DemoOptions, run_demo
+from deploy.supervisor import Supervisor
+from shared.profiles import load_profile
+from shared.zenoh_session import open_session
+
+GRASP_POSE = load_profile("justina").grasp_pose
+DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config(port: int, **gateway: object) -> DeploymentConfig:
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return DeploymentConfig.model_validate({
+        "zenoh": {"connect": [endpoint]},
+        "supervisor": {"router_listen": [endpoint]},
+        "gateway": {"mode": "lockstep", **gateway},
+    })
+
+
+def _plain_session(port: int) -> zenoh.Session:
+    """A Zenoh session built from docs/interfaces.md alone, no armscale code."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def _query(session: zenoh.Session, key: str = "armscale/justina/mass") -> dict | None:
+    for reply in session.get(key, timeout=2.0):
+        if reply.ok is not None:
+            return msgpack.unpackb(reply.ok.payload.to_bytes())
+    return None
+
+
+def _wait_report(session: zenoh.Session, done, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    report = None
+    while time.monotonic() < deadline:
+        report = _query(session)
+        if report is not None and done(report):
+            return report
+        time.sleep(0.25)
+    raise AssertionError(f"no report satisfied the condition within {timeout_s} s; last: {report}")
+
+
+def test_shipped_deployment_files_validate():
+    for path in [DEPLOY_DIR / "justina_sim.toml", *sorted((DEPLOY_DIR / "two_machines").glob("*.toml"))]:
+        config = load_config(path)
+        assert config.robot == "justina"
+
+
+def test_demo_is_accurate(tmp_path):
+    plot = tmp_path / "demo.png"
+    summary = run_demo(_config(_free_port()), DemoOptions(mass_kg=0.25, live=False, plot=plot))
+    assert summary["report_state"] == "settled"
+    assert abs(summary["error_pct"]) <= 2.0
+    for key in ("true_mass_kg", "estimated_mass_kg", "stop_time_s", "settle_time_s", "overshoot_pct", "method"):
+        assert key in summary
+    assert plot.stat().st_size > 10_000
+
+
+def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
+    port = _free_port()
+    with Supervisor(_config(port, initial_payload_kg=0.25)), _plain_session(port) as session:
+        StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
+        report = _wait_report(session, lambda r: r["state"] == "settled", timeout_s=40)
+        assert set(report) >= {"v", "robot", "stamp", "state", "mass_kg", "std_kg", "from_settled"}
+        assert report["robot"] == "justina" and report["v"] == 1
+        assert report["mass_kg"] == pytest.approx(0.25, rel=0.02)
+        assert 0 < report["std_kg"] < 0.02
+
+
+def test_grasp_then_release_through_sim_payload():
+    port = _free_port()
+    with Supervisor(_config(port)), _plain_session(port) as session:
+        StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
+        _wait_report(session, lambda r: r["state"] == "no_object", timeout_s=40)
+        session.put("armscale/justina/sim/payload", msgpack.packb({"mass_kg": 0.3}))
+        grasped = _wait_report(
+            session, lambda r: r["state"] == "settled" and abs(r["mass_kg"] - 0.3) < 0.006, timeout_s=40
+        )
+        session.put("armscale/justina/sim/payload", msgpack.packb({"mass_kg": 0}))
+        released = _wait_report(session, lambda r: r["state"] == "no_object", timeout_s=40)
+        assert released["stamp"] > grasped["stamp"]
+
+
+def test_killed_estimator_is_restarted_and_reports_resume():
+    port = _free_port()
+    config = _config(port, initial_payload_kg=0.25)
+    with Supervisor(config) as supervisor, _plain_session(port) as session:
+        StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
+        before = _wait_report(session, lambda r: r["state"] == "settled", timeout_s=40)
+        pid = supervisor.pids()["estimator"]
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        killed_at = time.monotonic()
+        _wait_report(session, lambda r: r["state"] == "invalid", timeout_s=5)
+        resumed = _wait_report(session, lambda r: r["state"] != "invalid" and r["stamp"] > before["stamp"],
+                               timeout_s=10)
+        assert time.monotonic() - killed_at <= 3.0 + 1.0  # reports resume within 3 s (+ query polling)
+        assert supervisor.restart_counts["estimator"] == 1
+        assert supervisor.pids()["estimator"] != pid
+        assert resumed["settled_stamp"] is not None  # the settled value was kept through the outage
+
+
+def _children(pid: int) -> set[int]:
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                found.add(int(entry.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_sigint_stops_armscale_up_with_no_process_left(tmp_path):
+    port = _free_port()
+    path = tmp_path / "deploy.toml"
+    path.write_text(
+        f'[zenoh]\nconnect = ["tcp/127.0.0.1:{port}"]\n[supervisor]\nrouter_listen = ["tcp/127.0.0.1:{port}"]\n'
+    )
+    up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--config", str(path)],
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        with open_session(_config(port).zenoh) as session:
+            StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        children = _children(up.pid)
+        assert len(children) == len(SERVICES)
+        up.send_signal(signal.SIGINT)
+        started = time.monotonic()
+        assert up.wait(timeout=6) == 0
+        assert time.monotonic() - started <= 5.0
+        assert not [pid for pid in children if _alive(pid)]
+    finally:
+        if up.poll() is None:
+            up.kill()
