@@ -14,8 +14,9 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from deploy.config import DeploymentConfig
 from services.estimator.core import METHODS
-from shared.profiles import DEFAULT_ROBOT, ProfileError, shipped_robots
+from shared.profiles import DEFAULT_ROBOT, ProfileError, load_profile, shipped_robots
 from shared.robot_model import RobotModelError
 
 EXIT_BAD_INPUT = 2
@@ -61,7 +62,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     up.add_argument("--config", type=Path, metavar="FILE",
                     help="deployment TOML (default: the simulated arm on loopback)")
+    demo = commands.add_parser(
+        "demo",
+        help="start the whole stack in processes and weigh the object the way another subsystem would",
+        description="Starts gateway (sim), estimator, reporter and controller through the supervisor, puts the "
+        "paper's grasp goal, watches the arm and the estimate, queries `mass`, compares it with the true mass, "
+        "writes a plot and stops the stack.",
+    )
+    demo.add_argument("--robot", default=None, help="shipped robot (default: the deployment's, justina)")
+    demo.add_argument("--mass", type=float, default=0.25, help="object mass, kg (default 0.25)")
+    demo.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML (default: embedded)")
+    demo.add_argument("--plot", type=Path, default=Path("armscale_demo.png"), metavar="FILE.png",
+                      help="where to write the plot (default armscale_demo.png)")
+    demo.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
+    for name, text in (("mass", "query the running stack's mass report once"),
+                       ("watch", "print the running stack's mass reports as they come, until Ctrl-C")):
+        client = commands.add_parser(name, help=text, description=text)
+        _client_options(client)
+    goal = commands.add_parser("goal", help="move the arm of the running stack to a pose",
+                               description="Put a goal: the controller moves there on a quintic trajectory.")
+    goal.add_argument("q", type=float, nargs="+", metavar="Q", help="goal joint positions, rad")
+    _client_options(goal)
+    payload = commands.add_parser("payload", help="sim only: attach (grasp) or, with 0, release an object",
+                                  description="Put sim/payload to the sim gateway of the running stack.")
+    payload.add_argument("mass", type=float, metavar="KG", help="object mass, kg (0 releases)")
+    payload.add_argument("--com-offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                         help="object CoM in the grasp frame, m (default: the robot's grasp point)")
+    _client_options(payload)
     return parser
+
+
+def _client_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot", default=None, help="robot key segment (default: the deployment's, justina)")
+    parser.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML whose Zenoh settings to use")
+    parser.add_argument("--connect", metavar="ENDPOINT", help="Zenoh endpoint (default tcp/127.0.0.1:7447)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -71,6 +105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _simulate(args)
         if args.command == "up":
             return _up(args)
+        if args.command == "demo":
+            return _demo(args)
+        return _client_command(args)
     except UsageError as e:
         sys.stderr.write(f"armscale {args.command}: {e}\n")
         return EXIT_BAD_INPUT
@@ -135,6 +172,83 @@ def _up(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from e
 
 
+def _deployment(args: argparse.Namespace) -> DeploymentConfig:
+    from deploy.config import ConfigError, load_config
+
+    try:
+        config = load_config(args.config)
+        if args.robot is not None:
+            config = config.model_copy(update={"robot": args.robot})
+            load_profile(args.robot)
+    except (ConfigError, ProfileError) as e:
+        raise UsageError(str(e)) from e
+    return config
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from deploy.client import StackUnavailableError
+    from deploy.demo import DemoOptions, run_demo
+    from shared.zenoh_session import ZenohUnavailableError
+
+    if not 0.0 <= args.mass <= 100.0 or not math.isfinite(args.mass):
+        raise UsageError(f"--mass must be between 0 and 100 kg, got {args.mass}")
+    if args.plot.suffix.lower() != ".png":
+        raise UsageError(f"--plot must name a .png file, got {args.plot}")
+    config = _deployment(args)
+    try:
+        summary = run_demo(config, DemoOptions(mass_kg=args.mass, plot=args.plot, live=sys.stderr.isatty()))
+    except (ZenohUnavailableError, StackUnavailableError) as e:
+        raise UsageError(str(e)) from e
+    sys.stdout.write(_human_summary(summary) + f"\n  report state    {summary['report_state']}\n"
+                     f"  plot            {args.plot}\n")
+    if args.json:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    return 0
+
+
+def _client_command(args: argparse.Namespace) -> int:
+    from deploy.client import StackClient, StackUnavailableError
+    from shared.schemas.codec import DecodeError, decode
+    from shared.schemas.report import MassReport
+    from shared.zenoh_session import ZenohUnavailableError, open_session
+
+    config = _deployment(args)
+    if args.command == "goal":
+        joints = len(load_profile(config.robot).grasp_pose)
+        if len(args.q) != joints:
+            raise UsageError(f"goal has {len(args.q)} values, {config.robot} has {joints} joints")
+        if not all(math.isfinite(q) for q in args.q):
+            raise UsageError(f"goal values must be finite, got {args.q}")
+    settings = config.zenoh if args.connect is None else config.zenoh.model_copy(update={"connect": [args.connect]})
+    try:
+        with open_session(settings) as session:
+            client = StackClient(session, config.robot)
+            if args.command == "mass":
+                sys.stdout.write(json.dumps(client.query_mass().model_dump()) + "\n")
+            elif args.command == "goal":
+                client.put_goal(args.q)
+            elif args.command == "payload":
+                client.put_payload(args.mass, args.com_offset)
+            else:
+                reports = session.declare_subscriber(client.keys.mass)
+                try:
+                    while True:
+                        sample = reports.recv()
+                        try:
+                            report = decode(bytes(sample.payload.to_bytes()), MassReport)
+                        except DecodeError:
+                            continue
+                        sys.stdout.write(json.dumps(report.model_dump()) + "\n")
+                        sys.stdout.flush()
+                except (KeyboardInterrupt, BrokenPipeError):
+                    return 0
+    except (ZenohUnavailableError, StackUnavailableError) as e:
+        raise UsageError(str(e)) from e
+    except ValidationError as e:
+        raise UsageError(_describe(e)) from e
+    return 0
+
+
 _OPTION_OF_FIELD = {
     "mass_kg": "--mass", "com_offset": "--com-offset", "goal": "--goal", "duration_s": "--duration",
     "seed": "--seed", "noise_counts": "--noise-counts", "param_error": "--param-error", "robot": "--robot",
@@ -158,7 +272,8 @@ def _human_summary(summary: dict[str, object]) -> str:
         return f"{value:.{digits}f}{unit}" if isinstance(value, float) else f"{value}{unit}"
 
     lines = [
-        f"robot {summary['robot']}, method {summary['method']}, seed {summary['seed']}",
+        f"robot {summary['robot']}, method {summary['method']}"
+        + (f", seed {summary['seed']}" if "seed" in summary else ""),
         f"  true mass       {fmt(summary['true_mass_kg'], ' kg')}",
         f"  estimated mass  {fmt(summary['estimated_mass_kg'], ' kg', 4)} ± {fmt(summary['std_kg'], ' kg', 4)}"
         f"  (error {fmt(summary['error_pct'], '%', 2)})",

@@ -104,6 +104,7 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
         method=config.estimator.method,
         robot=config.robot,
         samples=len(trace.t),
+        seed=config.gateway.plant.seed,
     )
     if options.plot is not None:
         from deploy.plot import plot_trace
