@@ -173,3 +173,20 @@ def test_sigint_stops_armscale_up_with_no_process_left(tmp_path):
     finally:
         if up.poll() is None:
             up.kill()
+
+
+@pytest.mark.parametrize("module", ["gateway.sim.service", "services.estimator.service",
+                                    "services.controller.service", "services.reporter.service"])
+def test_service_exits_2_on_bad_config_or_no_zenoh(tmp_path, module):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[estimator]\nmethod = 'magic'\n")
+    proc = subprocess.run([sys.executable, "-m", module, "--config", str(bad)], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2
+    assert "estimator.method" in proc.stderr and "Traceback" not in proc.stderr
+    unreachable = tmp_path / "unreachable.toml"
+    unreachable.write_text(f'[zenoh]\nconnect = ["tcp/127.0.0.1:{_free_port()}"]\nconnect_timeout_s = 0.5\n')
+    proc = subprocess.run([sys.executable, "-m", module, "--config", str(unreachable)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "cannot join Zenoh" in proc.stderr and "Traceback" not in proc.stderr
