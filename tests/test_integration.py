@@ -84,16 +84,48 @@ def test_demo_is_accurate(tmp_path):
     assert plot.stat().st_size > 10_000
 
 
+MALFORMED = [
+    b"\xc1",  # never valid msgpack
+    msgpack.packb({"q": [0.0] * 6}),  # wrong length
+    msgpack.packb({"q": [float("nan")] * 7}),  # not finite
+    msgpack.packb({"q": [0.0] * 7, "extra": 1}),  # unknown key
+    msgpack.packb([[[[[[]]]]]]),  # not a map, nested
+    b"\x92" * 200_000,  # deep nesting, over the size limit
+    msgpack.packb({"mass_kg": "heavy"}),  # wrong type
+]
+
+
 def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
     port = _free_port()
     with Supervisor(_config(port, initial_payload_kg=0.25)), _plain_session(port) as session:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        # Garbage on every key a service listens to is dropped; the stack goes on as if nothing came.
+        for key in ("goal", "sim/payload", "torque_command", "joint_state", "estimate/state", "estimate/mass"):
+            for payload in MALFORMED:
+                session.put(f"armscale/justina/{key}", payload)
         session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
         report = _wait_report(session, lambda r: r["state"] == "settled", timeout_s=40)
         assert set(report) >= {"v", "robot", "stamp", "state", "mass_kg", "std_kg", "from_settled"}
         assert report["robot"] == "justina" and report["v"] == 1
         assert report["mass_kg"] == pytest.approx(0.25, rel=0.02)
         assert 0 < report["std_kg"] < 0.02
+
+
+def test_two_machines_by_config_alone():
+    """The gateway in one supervisor with the router, the rest in another that only connects to it."""
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    arm = _config(port, initial_payload_kg=0.25)
+    arm.supervisor.services = ["gateway"]
+    main = DeploymentConfig.model_validate({
+        "zenoh": {"connect": [endpoint]}, "gateway": {"mode": "lockstep"},
+        "supervisor": {"router_listen": [], "services": ["estimator", "controller", "reporter"]},
+    })
+    with Supervisor(arm), Supervisor(main), _plain_session(port) as session:
+        StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
+        report = _wait_report(session, lambda r: r["state"] == "settled", timeout_s=40)
+        assert report["mass_kg"] == pytest.approx(0.25, rel=0.02)
 
 
 def test_grasp_then_release_through_sim_payload():
