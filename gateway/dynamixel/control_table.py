@@ -1,0 +1,102 @@
+"""The Dynamixel control table and motor models, as data.
+
+Addresses are the X-series / MX(2.0) Protocol 2.0 control table: ROBOTIS e-Manual,
+"XM430-W350" control table (https://emanual.robotis.com/docs/en/dxl/x/xm430-w350/#control-table),
+which the XM540 and MX(2.0) series share for every register used here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Register:
+    """One control-table entry: ``address``, ``size`` in bytes, signedness and access."""
+
+    name: str
+    address: int
+    size: int
+    signed: bool = False
+    writable: bool = True
+    eeprom: bool = False
+
+    def encode(self, value: int) -> bytes:
+        return int(value).to_bytes(self.size, "little", signed=self.signed)
+
+    def decode(self, data: bytes) -> int:
+        return int.from_bytes(data[: self.size], "little", signed=self.signed)
+
+
+MODEL_NUMBER = Register("Model Number", 0, 2, writable=False, eeprom=True)
+FIRMWARE_VERSION = Register("Firmware Version", 6, 1, writable=False, eeprom=True)
+ID = Register("ID", 7, 1, eeprom=True)
+BAUD_RATE = Register("Baud Rate", 8, 1, eeprom=True)
+RETURN_DELAY_TIME = Register("Return Delay Time", 9, 1, eeprom=True)
+OPERATING_MODE = Register("Operating Mode", 11, 1, eeprom=True)
+CURRENT_LIMIT = Register("Current Limit", 38, 2, eeprom=True)
+SHUTDOWN = Register("Shutdown", 63, 1, eeprom=True)
+TORQUE_ENABLE = Register("Torque Enable", 64, 1)
+HARDWARE_ERROR_STATUS = Register("Hardware Error Status", 70, 1, writable=False)
+BUS_WATCHDOG = Register("Bus Watchdog", 98, 1)
+GOAL_CURRENT = Register("Goal Current", 102, 2, signed=True)
+PRESENT_CURRENT = Register("Present Current", 126, 2, signed=True, writable=False)
+PRESENT_VELOCITY = Register("Present Velocity", 128, 4, signed=True, writable=False)
+PRESENT_POSITION = Register("Present Position", 132, 4, signed=True, writable=False)
+
+REGISTERS: tuple[Register, ...] = (
+    MODEL_NUMBER, FIRMWARE_VERSION, ID, BAUD_RATE, RETURN_DELAY_TIME, OPERATING_MODE, CURRENT_LIMIT,
+    SHUTDOWN, TORQUE_ENABLE, HARDWARE_ERROR_STATUS, BUS_WATCHDOG, GOAL_CURRENT, PRESENT_CURRENT,
+    PRESENT_VELOCITY, PRESENT_POSITION,
+)
+CONTROL_TABLE_SIZE = 147
+
+STATE_BLOCK_ADDRESS = PRESENT_CURRENT.address
+"""One SYNC_READ covers Present Current, Velocity and Position: 126-135, contiguous."""
+STATE_BLOCK_SIZE = PRESENT_POSITION.address + PRESENT_POSITION.size - PRESENT_CURRENT.address
+
+OPERATING_MODE_CURRENT = 0
+"""Operating Mode 0 is current (torque) control."""
+VELOCITY_UNIT_RAD_S = 0.229 * 2 * 3.141592653589793 / 60
+"""Present Velocity unit: 0.229 rev/min."""
+POSITION_COUNTS_PER_REV = 4096
+BUS_WATCHDOG_UNIT_S = 0.02
+"""Bus Watchdog unit: 20 ms; 0 disables it."""
+
+HARDWARE_ERRORS = {
+    0x01: "input voltage error",
+    0x04: "overheating error",
+    0x08: "motor encoder error",
+    0x10: "electrical shock error",
+    0x20: "overload error",
+}
+"""Hardware Error Status bits (e-Manual, Hardware Error Status, address 70)."""
+
+BAUD_RATES = {9600: 0, 57600: 1, 115200: 2, 1_000_000: 3, 2_000_000: 4, 3_000_000: 5, 4_000_000: 6, 4_500_000: 7}
+"""Baud Rate register values."""
+
+
+@dataclass(frozen=True)
+class MotorModel:
+    """A motor model: its Model Number, current unit and the torque it makes per ampere.
+
+    The torque constant is the e-Manual's stall torque over stall current at 12 V; it is a
+    default to override per joint once measured.
+    """
+
+    name: str
+    model_number: int
+    current_unit_a: float
+    torque_constant_nm_per_a: float
+    max_current_units: int
+
+
+MODELS: dict[str, MotorModel] = {
+    model.name: model
+    for model in (
+        MotorModel("XM430-W350", 1020, 0.00269, 4.1 / 2.3, 1193),
+        MotorModel("XM540-W270", 1120, 0.00269, 10.6 / 4.4, 2047),
+        MotorModel("MX-64(2.0)", 311, 0.00336, 6.0 / 4.1, 1941),
+        MotorModel("MX-106(2.0)", 321, 0.00336, 8.4 / 5.2, 2047),
+    )
+}

@@ -1,0 +1,195 @@
+"""Dynamixel Protocol 2.0 packets: framing, CRC-16, byte stuffing, status errors.
+
+Reference: ROBOTIS e-Manual, "DYNAMIXEL Protocol 2.0"
+(https://emanual.robotis.com/docs/en/dxl/protocol2/).
+
+    instruction: FF FF FD 00 | ID | LEN_L LEN_H | INST  | PARAM… | CRC_L CRC_H
+    status:      FF FF FD 00 | ID | LEN_L LEN_H | 0x55 | ERR | PARAM… | CRC_L CRC_H
+
+LEN counts everything after itself (instruction, parameters after stuffing, CRC). The CRC is
+CRC-16 with polynomial 0x8005 (not reflected, initial value 0) over every byte from the header to
+the last parameter, after stuffing. Stuffing: wherever FF FF FD appears from the instruction on,
+an extra FD follows, so the header pattern never shows up inside a packet.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import IntEnum
+
+HEADER = b"\xff\xff\xfd\x00"
+BROADCAST_ID = 0xFE
+MAX_ID = 0xFC
+MAX_PACKET_LENGTH = 1024
+"""LEN above this is a corrupted length field; no armscale exchange comes near it."""
+ALERT_BIT = 0x80
+
+
+class Instruction(IntEnum):
+    PING = 0x01
+    READ = 0x02
+    WRITE = 0x03
+    REBOOT = 0x08
+    STATUS = 0x55
+    SYNC_READ = 0x82
+    SYNC_WRITE = 0x83
+
+
+class StatusError(IntEnum):
+    """The error number in a status packet's ERR byte (bits 0-6)."""
+
+    NONE = 0
+    RESULT_FAIL = 1
+    INSTRUCTION = 2
+    CRC = 3
+    DATA_RANGE = 4
+    DATA_LENGTH = 5
+    DATA_LIMIT = 6
+    ACCESS = 7
+
+
+def _crc_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x8005) if crc & 0x8000 else crc << 1
+        table.append(crc & 0xFFFF)
+    return tuple(table)
+
+
+CRC_TABLE = _crc_table()
+
+
+def crc16(data: bytes | bytearray, crc: int = 0) -> int:
+    for byte in data:
+        crc = ((crc << 8) ^ CRC_TABLE[((crc >> 8) ^ byte) & 0xFF]) & 0xFFFF
+    return crc
+
+
+def stuff(body: bytes) -> bytes:
+    """Insert FD after every FF FF FD in ``body`` (instruction and parameters)."""
+    out = bytearray()
+    for byte in body:
+        out.append(byte)
+        if out[-3:] == b"\xff\xff\xfd":
+            out.append(0xFD)
+    return bytes(out)
+
+
+def unstuff(body: bytes) -> bytes:
+    """Remove the FD that follows every FF FF FD."""
+    out = bytearray()
+    i = 0
+    while i < len(body):
+        out.append(body[i])
+        stuffed_next = out[-3:] == b"\xff\xff\xfd" and body[i + 1 : i + 2] == b"\xfd"
+        i += 2 if stuffed_next else 1
+    return bytes(out)
+
+
+class ProtocolError(Exception):
+    """A packet that cannot be accepted; subclasses say why, for the fault counters."""
+
+    kind = "protocol"
+
+
+class ReplyTimeoutError(ProtocolError):
+    """No reply, or a reply cut short, within the computed timeout."""
+
+    kind = "timeout"
+
+
+class CrcError(ProtocolError):
+    kind = "crc"
+
+
+class FramingError(ProtocolError):
+    """Wrong length, id or instruction for the exchange under way."""
+
+    kind = "framing"
+
+
+@dataclass(frozen=True)
+class Packet:
+    """A decoded packet. ``error`` is the ERR byte of a status packet (0 for instructions)."""
+
+    id: int
+    instruction: int
+    params: bytes
+    error: int = 0
+
+    @property
+    def alert(self) -> bool:
+        return bool(self.error & ALERT_BIT)
+
+    @property
+    def error_number(self) -> int:
+        return self.error & 0x7F
+
+
+def _frame(device_id: int, body: bytes) -> bytes:
+    if not 0 <= device_id <= BROADCAST_ID:
+        raise ValueError(f"id {device_id} out of range 0-{BROADCAST_ID}")
+    stuffed = stuff(body)
+    length = len(stuffed) + 2
+    head = HEADER + bytes([device_id, length & 0xFF, length >> 8]) + stuffed
+    crc = crc16(head)
+    return head + bytes([crc & 0xFF, crc >> 8])
+
+
+def encode_instruction(device_id: int, instruction: int, params: bytes = b"") -> bytes:
+    return _frame(device_id, bytes([instruction]) + params)
+
+
+def encode_status(device_id: int, error: int, params: bytes = b"") -> bytes:
+    return _frame(device_id, bytes([Instruction.STATUS, error]) + params)
+
+
+def read_packet(read: Callable[[int], bytes]) -> Packet:
+    """Read one packet with ``read(n)``, which returns exactly n bytes or fewer on timeout.
+
+    Bytes before a header are skipped (a bus can carry leftovers of a corrupted reply).
+    """
+    window = b""
+    skipped = 0
+    while window != HEADER:
+        byte = read(1)
+        if not byte:
+            raise ReplyTimeoutError("no reply" if not window else f"timeout inside a header ({window!r})")
+        window = (window + byte)[-4:]
+        skipped += 1
+        if skipped > MAX_PACKET_LENGTH:
+            raise FramingError("no packet header in 1 kB of bus traffic")
+    head = read(3)
+    if len(head) < 3:
+        raise ReplyTimeoutError("truncated packet: id and length missing")
+    device_id, length = head[0], head[1] | head[2] << 8
+    if not 3 <= length <= MAX_PACKET_LENGTH:
+        raise FramingError(f"packet length {length} is out of range")
+    rest = read(length)
+    if len(rest) < length:
+        raise ReplyTimeoutError(f"truncated packet: {len(rest)} of {length} bytes")
+    if crc16(HEADER + head + rest[:-2]) != (rest[-2] | rest[-1] << 8):
+        raise CrcError(f"CRC mismatch in a packet from id {device_id}")
+    body = unstuff(rest[:-2])
+    instruction = body[0]
+    if instruction == Instruction.STATUS:
+        if len(body) < 2:
+            raise FramingError("status packet without an error byte")
+        return Packet(device_id, instruction, body[2:], body[1])
+    return Packet(device_id, instruction, body[1:])
+
+
+def decode_packet(frame: bytes) -> Packet:
+    """Decode one whole packet held in ``frame`` (tests, the emulator)."""
+    position = 0
+
+    def read(n: int) -> bytes:
+        nonlocal position
+        chunk = frame[position : position + n]
+        position += len(chunk)
+        return chunk
+
+    return read_packet(read)
