@@ -25,7 +25,7 @@ Columns:
 * ``miss %``: answered joint_states whose command arrived *after* the next joint_state (n + 1)
   arrived: the gateway had already stepped the plant with an older command (a stale command, one
   sample late or worse). Against the gateway's clock this is a deadline of one sample period
-  minus the gateway's own step time, seen through the observer.
+  plus the gateway's own plant step (it publishes n + 1 after stepping), seen through the observer.
 * ``gw miss %``: the same from the gateway's side, free of the observer's noise: joint_state n + 1
   carries the torque applied after sample n, which equals the command answering n (clamped and
   quantized the way the gateway does) exactly when that command was in time. It is the stricter
@@ -49,13 +49,14 @@ Tables:
 3. CPU per service during the 250 Hz window: utime + stime from ``/proc/<pid>/stat`` (clock ticks,
    ``SC_CLK_TCK``) at the start and end of the window, as a percentage of one core. ``bench
    process`` is this process (``/proc/self``): supervisor, Zenoh router *and* the observer session.
-   ``other processes`` and ``whole machine`` come from ``/proc/stat`` (all cores' busy time over
-   the same window): load from outside the stack, which skews every number here, shows up there.
+   ``other processes``: the same over every other process of the machine (those alive at the end
+   of the window; ones that exited during it are missed): load from outside the stack, which skews
+   every number here, shows up there. ``whole machine``: stack + others, out of ``nproc`` x 100 %.
 4. Lock-step speed: ``gateway.mode = "lockstep"`` (the gateway advances one sample as soon as the
    command answering the last one arrives), samples per wall second over ``--lockstep-duration`` s
    (default 5) from the seq advance, and real-time factor = (samples/s) / sample_rate_hz.
 
-Default total run time is about 60-80 s (each stack takes a few seconds to start). With ``--json``
+Default total run time is about 55-60 s (six stacks, each a few seconds to start and stop). With ``--json``
 all rows are printed as one JSON list, each row with a ``table`` key.
 """
 
@@ -129,10 +130,19 @@ def _cpu_ticks(pid: int | str) -> int | None:
     return int(fields[11]) + int(fields[12])  # fields 14 and 15 of proc(5), after pid and (comm)
 
 
-def _machine_busy_ticks() -> int:
-    """Busy clock ticks of all cores together since boot (/proc/stat: everything but idle and iowait)."""
-    fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:9]]
-    return sum(fields) - fields[3] - fields[4]
+def _all_cpu_ticks() -> dict[int, int]:
+    """pid -> utime + stime of every process now.
+
+    Per process rather than /proc/stat's machine totals: those are sampled at the timer tick, and a
+    stack that wakes for well under a tick at a time shows there as a fraction of what it used.
+    """
+    ticks: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            value = _cpu_ticks(entry.name)
+            if value is not None:
+                ticks[int(entry.name)] = value
+    return ticks
 
 
 @dataclass
@@ -155,7 +165,7 @@ class Capture:
     commands: list[tuple[float, bytes]]
     cpu: dict[str, dict[str, Any]] = field(default_factory=dict)
     restarts: dict[str, int] = field(default_factory=dict)
-    machine_busy_s: float | None = None
+    others_s: float | None = None
     decoded: Decoded | None = None
 
 
@@ -210,11 +220,11 @@ def run_stack(rate_hz: float, mode: str, duration_s: float) -> Capture:
             pids_named: dict[str, int | str] = {**pids, "bench process": "self"}
             client.put_goal(GOAL)
             ticks0 = {name: _cpu_ticks(pid) for name, pid in pids_named.items()}
-            busy0 = _machine_busy_ticks()
+            all0 = _all_cpu_ticks()
             t0 = clock()
             time.sleep(duration_s)
             t1 = clock()
-            busy1 = _machine_busy_ticks()
+            all1 = _all_cpu_ticks()
             ticks1 = {name: _cpu_ticks(pid) for name, pid in pids_named.items()}
             time.sleep(GRACE_S)
             for subscriber in subscribers:
@@ -236,7 +246,9 @@ def run_stack(rate_hz: float, mode: str, duration_s: float) -> Capture:
         }
     if any(restarts.values()):
         print(f"warning: services restarted during the {rate_hz:g} Hz {mode} run: {restarts}", file=sys.stderr)
-    return Capture(rate_hz, mode, t0, t1, list(states), list(commands), cpu, restarts, (busy1 - busy0) / hz)
+    ours = {os.getpid(), *pids.values()}
+    others = sum(ticks - all0.get(pid, 0) for pid, ticks in all1.items() if pid not in ours) / hz
+    return Capture(rate_hz, mode, t0, t1, list(states), list(commands), cpu, restarts, others)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -410,19 +422,19 @@ def main() -> None:
     main_run = run_stack(250.0, "realtime", args.duration)
     move_s = move_duration_s(DeploymentConfig().controller.mean_speed)
     split = main_run.t0 + move_s
-    latency_rows = [
-        {"part": "all", **latency_stats(main_run)},
-        {"part": f"moving (0-{move_s:g} s)", **latency_stats(main_run, end=split)},
-        {"part": f"still ({move_s:g}-{args.duration:g} s)", **latency_stats(main_run, start=split)},
-    ]
+    latency_rows = [{"part": "all", **latency_stats(main_run)}]
+    if args.duration > move_s:  # else the whole window is the move
+        latency_rows += [
+            {"part": f"moving (0-{move_s:g} s)", **latency_stats(main_run, end=split)},
+            {"part": f"still ({move_s:g}-{args.duration:g} s)", **latency_stats(main_run, start=split)},
+        ]
     wall = main_run.t1 - main_run.t0
     cpu_rows = [{"process": name, **values} for name, values in main_run.cpu.items()]
     total_s = sum(r["cpu_s"] for r in cpu_rows if r["cpu_s"] is not None)
     cpu_rows.append({"process": "stack total", "pid": None, "cpu_s": total_s, "cpu_pct": 100.0 * total_s / wall})
-    if main_run.machine_busy_s is not None:
-        busy = main_run.machine_busy_s
-        cpu_rows.append({"process": "other processes", "pid": None, "cpu_s": max(busy - total_s, 0.0),
-                         "cpu_pct": 100.0 * max(busy - total_s, 0.0) / wall})
+    if main_run.others_s is not None:
+        others, busy = main_run.others_s, main_run.others_s + total_s
+        cpu_rows.append({"process": "other processes", "pid": None, "cpu_s": others, "cpu_pct": 100.0 * others / wall})
         cpu_rows.append({"process": "whole machine", "pid": None, "cpu_s": busy, "cpu_pct": 100.0 * busy / wall})
 
     sweep_rows: list[dict[str, Any]] = []

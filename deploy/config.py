@@ -12,6 +12,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from gateway.dynamixel.hardware import DynamixelConfig
 from gateway.sim.plant import PlantConfig
 from services.estimator.core import EstimatorConfig
 from shared.profiles import DEFAULT_ROBOT
@@ -20,15 +21,18 @@ from shared.zenoh_session import DEFAULT_ENDPOINT, ZenohSettings
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-class SimGatewayConfig(BaseModel):
-    """The simulated arm behind Zenoh."""
+class GatewayConfig(BaseModel):
+    """The process that owns the arm: the simulated one, or Dynamixel motors on a serial bus."""
 
     model_config = _STRICT
+    kind: Literal["sim", "dynamixel"] = Field(default="sim", description="Which gateway owns the arm.")
+    dynamixel: DynamixelConfig = Field(default_factory=DynamixelConfig, description="kind = dynamixel: bus, motors.")
     mode: Literal["realtime", "lockstep"] = Field(
         default="realtime",
         description="realtime: sample at the plant rate whatever happens. lockstep (tests, benchmarks): advance "
         "one sample when the command answering the last one arrives, or after lockstep_timeout_s.",
     )
+    # The sim gateway's own settings follow; the Dynamixel bus has its own clock (sample_rate_hz still applies).
     lockstep_timeout_s: float = Field(default=0.2, gt=0, le=60, description="lockstep: longest wait for a command, s.")
     initial_payload_kg: float = Field(default=0.0, ge=0, le=100, description="Object held from the start, kg.")
     plant: PlantConfig = Field(default_factory=PlantConfig, description="Sampling, encoder and torque register.")
@@ -74,7 +78,7 @@ class DeploymentConfig(BaseModel):
     model_config = _STRICT
     robot: str = Field(default=DEFAULT_ROBOT, description="Shipped robot profile, also the key prefix segment.")
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="How every service joins Zenoh.")
-    gateway: SimGatewayConfig = Field(default_factory=SimGatewayConfig, description="Sim gateway.")
+    gateway: GatewayConfig = Field(default_factory=GatewayConfig, description="The gateway (sim or dynamixel).")
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator service.")
     controller: ControllerServiceConfig = Field(default_factory=ControllerServiceConfig, description="Controller.")
     reporter: ReporterConfig = Field(default_factory=ReporterConfig, description="Reporter service.")

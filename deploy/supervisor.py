@@ -47,6 +47,9 @@ SERVICE_MODULES: dict[str, str] = {
     "reporter": "services.reporter.service",
 }
 
+#: The gateway module when the deployment's gateway is a Dynamixel bus rather than the sim.
+DYNAMIXEL_GATEWAY_MODULE = "gateway.dynamixel.service"
+
 #: The gateway first: it owns the arm and publishes what the others consume; the controller last, once
 #: something is listening to what it commands.
 START_ORDER: tuple[str, ...] = ("gateway", "estimator", "reporter", "controller")
@@ -289,6 +292,8 @@ class Supervisor:
         """Start one service; caller holds _lock. Its own session keeps terminal signals away from it."""
         assert self._config_file is not None
         module = SERVICE_MODULES[child.service]
+        if child.service == "gateway" and self.config.gateway.kind == "dynamixel":
+            module = DYNAMIXEL_GATEWAY_MODULE
         process = subprocess.Popen(
             [sys.executable, "-m", module, "--config", str(self._config_file)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, errors="replace",

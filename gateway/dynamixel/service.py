@@ -1,0 +1,156 @@
+"""The Dynamixel gateway process: real motors (or the emulated bus) behind the armscale contract.
+
+Every cycle, at ``gateway.plant.sample_rate_hz`` (250 Hz by default):
+
+1. one SYNC_READ of Present Current, Velocity and Position (addresses 126-135);
+2. publish ``joint_state``: q in rad and the *measured* torque from Present Current;
+3. one SYNC_WRITE of Goal Current from the latest valid ``torque_command`` (it waits up to
+   ANSWER_WAIT of the period for the answer to this very sample), or gravity hold from the
+   gateway's own model while there is none.
+
+Short fault bursts are retried within the cycle. Faulty cycles for longer than the fault budget put
+the arm in its error state: the gateway stops commanding (the motors' Bus Watchdog then stops them),
+reports it, and tries to bring the bus back every RECOVER_PERIOD_S; once back it starts again from
+gravity hold, never from a command sent before the fault.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from gateway.dynamixel.hardware import DynamixelArm, HardwareError, Lifecycle
+from gateway.dynamixel.protocol import ProtocolError
+from shared.keys import Keys
+from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
+from shared.schemas.command import TorqueCommand
+from shared.schemas.joint_state import JointState
+from shared.service import EXIT_CONFIG, EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
+
+SERVICE = "gateway"
+MAX_COMMAND_AGE_SAMPLES = 25
+"""A command answering a sample older than this (100 ms at 250 Hz) is stale and not applied."""
+ANSWER_WAIT = 0.6
+"""Fraction of the period the cycle waits for the command that answers its own sample."""
+RECOVER_PERIOD_S = 0.5
+
+
+class DynamixelGateway:
+    def __init__(self, context: ServiceContext) -> None:
+        self.session = context.session
+        self.config = context.config
+        self.robot = context.robot
+        self.log = context.log
+        self.keys = Keys(context.config.robot)
+        self.arm = DynamixelArm(self.robot, context.config.gateway.dynamixel)
+        self.period = 1.0 / context.config.gateway.plant.sample_rate_hz
+        self.inbox = Inbox(maxsize=256)
+        self.rejects = RejectCounter(self.log)
+        self.seq = 0
+        self.command: TorqueCommand | None = None
+        self.hold_cycles = 0
+        self.faulty_cycles = 0
+
+    def run(self, stop: StopFlag) -> int:
+        try:
+            self.arm.configure()
+        except HardwareError as e:
+            self.log.error("bad configuration: %s", e)
+            return EXIT_CONFIG
+        keys = self.keys
+        publisher = self.session.declare_publisher(keys.joint_state)
+        subscriber = self.session.declare_subscriber(keys.torque_command, self.inbox.callback(keys.torque_command))
+        token = self.session.liveliness().declare_token(keys.alive(SERVICE))
+        started = time.monotonic()
+        try:
+            while not stop.stopped:
+                if self.arm.state is not Lifecycle.ACTIVE:
+                    self._bring_up(stop)
+                    continue
+                self._cycle(publisher, started)
+        finally:
+            self.arm.deactivate()
+            bus = self.arm.bus
+            self.log.info("stopping: arm made safe (%s) and torque off; faults %s; %d hold cycles, %d rejected",
+                          self.config.gateway.dynamixel.safe_state, dict(bus.faults) if bus else {},
+                          self.hold_cycles, self.rejects.total)
+            token.undeclare()
+            subscriber.undeclare()
+            publisher.undeclare()
+        return EXIT_OK
+
+    def _bring_up(self, stop: StopFlag) -> None:
+        try:
+            if self.arm.state is Lifecycle.ERROR:
+                self.arm.recover()
+            else:
+                self.arm.activate()
+        except HardwareError as e:
+            self.log.warning("%s; retrying in %.1f s", e, RECOVER_PERIOD_S)
+            stop.event.wait(RECOVER_PERIOD_S)
+            return
+        self.command = None  # nothing from before the outage is ever applied
+        self.faulty_cycles = 0
+        self.log.info("motors %s active in current mode, holding on gravity", self.arm.ids)
+
+    def _cycle(self, publisher, started: float) -> None:
+        cycle_start = time.monotonic()
+        try:
+            q, _, tau = self.arm.read()
+            if self.arm.bus is not None and self.arm.bus.alerts:
+                causes = self.arm.hardware_errors()
+                self.log.error("motor alert %s: torque off; a person must clear it (with torque off)", causes)
+                self.arm.fail(f"alert {causes}")
+                self.arm.deactivate()
+                self.arm.state = Lifecycle.ERROR
+                return
+            publisher.put(encode(JointState(stamp=cycle_start - started, seq=self.seq, q=q.tolist(),
+                                            tau=tau.tolist(), safe_state="active")))
+            self._drain(self.seq, until=cycle_start + ANSWER_WAIT * self.period)
+            self.arm.write(self._torque(q))
+            self.faulty_cycles = 0
+        except ProtocolError as e:
+            self.faulty_cycles += 1
+            if self.faulty_cycles * self.period >= self.config.gateway.dynamixel.fault_budget_s:
+                self.log.error("bus faults for %.2f s (last: %s): error state, commands stopped",
+                               self.faulty_cycles * self.period, e)
+                self.arm.fail(str(e))
+        except OSError as e:
+            self.log.error("serial port lost (%s): error state; waiting for it to come back", e)
+            self.arm.fail(str(e))
+        self.seq += 1
+        remaining = cycle_start + self.period - time.monotonic()
+        if remaining > 0:
+            self._drain(self.seq - 1, until=cycle_start + self.period)
+
+    def _drain(self, seq: int, until: float) -> None:
+        while (remaining := until - time.monotonic()) > 0:
+            item = self.inbox.get(timeout_s=remaining)
+            if item is None:
+                return
+            try:
+                command = decode(item[1], TorqueCommand, self.robot.n)
+            except DecodeError as e:
+                self.rejects.reject(item[0], e)
+                continue
+            if command.answers_seq <= seq and (self.command is None or command.answers_seq >= self.command.answers_seq):
+                self.command = command
+            if command.answers_seq == seq:
+                return
+
+    def _torque(self, q: np.ndarray) -> np.ndarray:
+        command = self.command
+        if command is not None and self.seq - command.answers_seq <= MAX_COMMAND_AGE_SAMPLES:
+            return np.array(command.tau)
+        self.hold_cycles += 1
+        return self.robot.gravity_torque(q)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return service_main(SERVICE, __doc__, DynamixelGateway, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
