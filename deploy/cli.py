@@ -75,6 +75,17 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--plot", type=Path, default=Path("armscale_demo.png"), metavar="FILE.png",
                       help="where to write the plot (default armscale_demo.png)")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
+    gateway = commands.add_parser(
+        "gateway", help="run a gateway process on its own (the supervisor normally starts it)",
+        description="Run the Dynamixel gateway: PING and check the motors, current mode, Bus Watchdog, torque on "
+        "with gravity hold, then the 250 Hz cycle, publishing joint_state and applying torque_command.",
+    )
+    gateway.add_argument("kind", choices=["dynamixel"], help="gateway kind")
+    gateway.add_argument("--port", required=True, metavar="DEV", help="serial device, e.g. /dev/ttyUSB0")
+    gateway.add_argument("--baud", type=int, default=None, help="bus baud rate (default 1000000)")
+    gateway.add_argument("--ids", default=None, metavar="1,2,...", help="motor ids in chain order (default 1..n)")
+    gateway.add_argument("--robot", default=None, help="shipped robot (default: the deployment's, justina)")
+    gateway.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML (Zenoh, motor models, ...)")
     for name, text in (("mass", "query the running stack's mass report once"),
                        ("watch", "print the running stack's mass reports as they come, until Ctrl-C")):
         client = commands.add_parser(name, help=text, description=text)
@@ -107,6 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _up(args)
         if args.command == "demo":
             return _demo(args)
+        if args.command == "gateway":
+            return _gateway(args)
         return _client_command(args)
     except UsageError as e:
         sys.stderr.write(f"armscale {args.command}: {e}\n")
@@ -204,6 +217,36 @@ def _demo(args: argparse.Namespace) -> int:
     if args.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     return 0
+
+
+def _gateway(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from gateway.dynamixel.service import main as gateway_main
+
+    config = _deployment(args)
+    dynamixel = config.gateway.dynamixel.model_dump()
+    dynamixel["port"] = args.port
+    if args.baud is not None:
+        dynamixel["baud"] = args.baud
+    if args.ids is not None:
+        try:
+            ids = [int(part) for part in args.ids.split(",")]
+        except ValueError as e:
+            raise UsageError(f"--ids must be comma-separated integers, got {args.ids!r}") from e
+        model = config.gateway.dynamixel.default_model
+        dynamixel["joints"] = [{"id": device_id, "model": model} for device_id in ids]
+    try:
+        config = config.model_validate(
+            {**config.model_dump(), "gateway": {**config.gateway.model_dump(), "kind": "dynamixel",
+                                                "dynamixel": dynamixel}}
+        )
+    except ValidationError as e:
+        raise UsageError(_describe(e)) from e
+    with tempfile.NamedTemporaryFile("w", suffix=".json", prefix="armscale-gateway-") as handle:
+        handle.write(config.model_dump_json())
+        handle.flush()
+        return gateway_main(["--config", handle.name])
 
 
 def _client_command(args: argparse.Namespace) -> int:
