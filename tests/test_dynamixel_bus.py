@@ -84,7 +84,7 @@ def _with_sdk_crc(hex_without_crc: str) -> bytes:
 
     packet = list(bytes.fromhex(hex_without_crc))
     crc = Protocol2PacketHandler().updateCRC(0, packet, len(packet))
-    return bytes(packet + [crc & 0xFF, crc >> 8])
+    return bytes([*packet, crc & 0xFF, crc >> 8])
 
 
 @pytest.mark.parametrize(
