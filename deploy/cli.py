@@ -72,6 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--robot", default=None, help="shipped robot (default: the deployment's, justina)")
     demo.add_argument("--mass", type=float, default=0.25, help="object mass, kg (default 0.25)")
     demo.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML (default: embedded)")
+    demo.add_argument("--gateway", choices=["sim", "dynamixel"], default="sim",
+                      help="sim, or the Dynamixel gateway on an emulated bus backed by the simulator")
     demo.add_argument("--plot", type=Path, default=Path("armscale_demo.png"), metavar="FILE.png",
                       help="where to write the plot (default armscale_demo.png)")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
@@ -100,6 +102,22 @@ def build_parser() -> argparse.ArgumentParser:
     payload.add_argument("--com-offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
                          help="object CoM in the grasp frame, m (default: the robot's grasp point)")
     _client_options(payload)
+    emulate = commands.add_parser(
+        "emulate", help="emulate a motor bus on a pty, backed by the simulated arm, until Ctrl-C",
+        description="Open a pty that behaves as the arm's motor bus (one Dynamixel per joint, Protocol 2.0) and "
+        "print `pty /dev/pts/N`: open that path where the USB adapter's port would go.",
+    )
+    emulate.add_argument("kind", choices=["dynamixel"], help="bus to emulate")
+    emulate.add_argument("--robot", default=DEFAULT_ROBOT, help=f"shipped robot ({', '.join(shipped_robots())})")
+    emulate.add_argument("--mass", type=float, default=0.0, help="object in the gripper, kg (default 0)")
+    emulate.add_argument("--baud", type=int, default=1_000_000, help="Baud Rate register's rate (default 1000000)")
+    emulate.add_argument("--return-delay-us", type=float, default=0.0, metavar="US",
+                         help="Return Delay Time, µs (default 0; the factory value is 500)")
+    emulate.add_argument("--seed", type=int, default=0, help="encoder noise and fault seed (default 0)")
+    emulate.add_argument("--faults", default="", metavar="SPEC",
+                         help="fault injection, comma-separated NAME[:VALUE][@ID[+ID...]]: crc[:P], truncated[:P], "
+                         "wrong_id[:P] (probability, default 1), late[:T] (5ms, 0.2s; default 100ms), silence, "
+                         "overload; @ids aims a fault at those motors. Example: crc:0.1,late:50ms@3")
     return parser
 
 
@@ -118,6 +136,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _up(args)
         if args.command == "demo":
             return _demo(args)
+        if args.command == "emulate":
+            return _emulate(args)
         if args.command == "gateway":
             return _gateway(args)
         return _client_command(args)
@@ -209,7 +229,8 @@ def _demo(args: argparse.Namespace) -> int:
         raise UsageError(f"--plot must name a .png file, got {args.plot}")
     config = _deployment(args)
     try:
-        summary = run_demo(config, DemoOptions(mass_kg=args.mass, plot=args.plot, live=sys.stderr.isatty()))
+        summary = run_demo(config, DemoOptions(mass_kg=args.mass, gateway=args.gateway, plot=args.plot,
+                                               live=sys.stderr.isatty()))
     except (ZenohUnavailableError, StackUnavailableError) as e:
         raise UsageError(str(e)) from e
     sys.stdout.write(_human_summary(summary) + f"\n  report state    {summary['report_state']}\n"
@@ -247,6 +268,25 @@ def _gateway(args: argparse.Namespace) -> int:
         handle.write(config.model_dump_json())
         handle.flush()
         return gateway_main(["--config", handle.name])
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    from gateway.dynamixel.emulator import DynamixelEmulator, FaultConfig, serve_until_signal
+    from shared.service import configure_logging
+
+    if not 0.0 <= args.mass <= 100.0 or not math.isfinite(args.mass):
+        raise UsageError(f"--mass must be between 0 and 100 kg, got {args.mass}")
+    try:
+        faults = FaultConfig.parse(args.faults)
+    except ValueError as e:
+        raise UsageError(f"--faults: {e}") from e
+    try:
+        emulator = DynamixelEmulator(args.robot, mass_kg=args.mass, return_delay_us=args.return_delay_us,
+                                     faults=faults, baud=args.baud, seed=args.seed)
+    except (ProfileError, RobotModelError, ValueError) as e:
+        raise UsageError(str(e)) from e
+    configure_logging("emulator")
+    return serve_until_signal(emulator)
 
 
 def _client_command(args: argparse.Namespace) -> int:

@@ -11,6 +11,7 @@ import math
 import sys
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,6 +37,8 @@ well inside the 5 mrad rest band of ``summarize``."""
 @dataclass
 class DemoOptions:
     mass_kg: float = 0.25
+    gateway: str = "sim"
+    """``sim``, or ``dynamixel``: the Dynamixel gateway on an emulated bus (a pty) backed by the plant."""
     max_wait_s: float = 40.0
     settled_for_s: float = 1.0
     plot: Path | None = None
@@ -75,24 +78,51 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
     """Run the demo and return its summary (the fields of ``armscale simulate --json``)."""
     profile = load_profile(config.robot)
     config = config.model_copy(deep=True)
-    config.gateway.initial_payload_kg = options.mass_kg
     keys = Keys(config.robot)
     n = len(profile.grasp_pose)
     recorder = _Recorder(n)
-    with Supervisor(config) as _supervisor, open_session(config.zenoh) as session:
-        client = StackClient(session, config.robot)
-        client.wait_for(SERVICES, timeout_s=30.0)
-        subscribers = [
-            session.declare_subscriber(keys.joint_state, recorder.on(JointState, "joint")),
-            session.declare_subscriber(keys.estimate_state, recorder.on(StateEstimate, "state")),
-            session.declare_subscriber(keys.estimate_mass, recorder.on(MassEstimate, "mass")),
-            session.declare_subscriber(keys.mass, recorder.on(MassReport, "report")),
-        ]
-        client.put_goal(list(profile.grasp_pose))
-        _watch(recorder, options)
-        final = client.query_mass()
-        for subscriber in subscribers:
-            subscriber.undeclare()
+    with ExitStack() as stack:
+        if options.gateway == "dynamixel":
+            from gateway.dynamixel.emulator import DEFAULT_MODELS, DynamixelEmulator
+            from gateway.dynamixel.hardware import JointConfig
+
+            emulator = stack.enter_context(DynamixelEmulator(
+                config.robot, options.mass_kg, held_until_torque=True, seed=config.gateway.plant.seed,
+            ))
+            config.gateway.kind = "dynamixel"
+            config.gateway.dynamixel.port = emulator.port_path
+            config.gateway.dynamixel.joints = [
+                JointConfig(id=i + 1, model=model) for i, model in enumerate(DEFAULT_MODELS[config.robot])
+            ]
+        else:
+            config.gateway.initial_payload_kg = options.mass_kg
+        final = _drive(stack, config, profile.grasp_pose, keys, recorder, options)
+    return _summarize_demo(config, options, recorder, final)
+
+
+def _drive(stack: ExitStack, config: DeploymentConfig, goal: list[float], keys: Keys, recorder: _Recorder,
+           options: DemoOptions) -> MassReport:
+    """Start the stack, put the goal, watch until settled, query the mass."""
+    stack.enter_context(Supervisor(config))
+    session = stack.enter_context(open_session(config.zenoh))
+    client = StackClient(session, config.robot)
+    client.wait_for(SERVICES, timeout_s=30.0)
+    subscribers = [
+        session.declare_subscriber(keys.joint_state, recorder.on(JointState, "joint")),
+        session.declare_subscriber(keys.estimate_state, recorder.on(StateEstimate, "state")),
+        session.declare_subscriber(keys.estimate_mass, recorder.on(MassEstimate, "mass")),
+        session.declare_subscriber(keys.mass, recorder.on(MassReport, "report")),
+    ]
+    client.put_goal(list(goal))
+    _watch(recorder, options)
+    final = client.query_mass()
+    for subscriber in subscribers:
+        subscriber.undeclare()
+    return final
+
+
+def _summarize_demo(config: DeploymentConfig, options: DemoOptions, recorder: _Recorder,
+                    final: MassReport) -> dict[str, object]:
     trace = _trace(recorder)
     summary = summarize(trace, options.mass_kg)
     summary.update(
@@ -103,6 +133,7 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
         report_state=final.state,
         method=config.estimator.method,
         robot=config.robot,
+        gateway=options.gateway,
         samples=len(trace.t),
         seed=config.gateway.plant.seed,
     )
@@ -110,7 +141,8 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
         from deploy.plot import plot_trace
 
         plot_trace(trace, summary, options.mass_kg, config.estimator.method,
-                   f"armscale demo: {config.robot}, {options.mass_kg} kg, over Zenoh", options.plot)
+                   f"armscale demo: {config.robot}, {options.mass_kg} kg, {options.gateway} gateway, over Zenoh",
+                   options.plot)
     return summary
 
 
@@ -144,6 +176,9 @@ def _trace(recorder: _Recorder) -> Trace:
     with recorder.lock:
         joints = list(recorder.joint)
         states, masses = dict(recorder.state), dict(recorder.mass)
+    # The demo stops listening while the gateway still publishes: the last samples have no estimate yet.
+    while joints and joints[-1].seq not in masses:
+        joints.pop()
     trace = Trace()
     if not joints:
         return trace

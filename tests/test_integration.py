@@ -222,3 +222,11 @@ def test_service_exits_2_on_bad_config_or_no_zenoh(tmp_path, module):
                           text=True, timeout=60)
     assert proc.returncode == 2
     assert "cannot join Zenoh" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_demo_on_the_emulated_dynamixel_bus_is_accurate():
+    """The whole stack with the Dynamixel gateway on a pty, the emulator backed by the plant."""
+    summary = run_demo(_config(_free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", live=False))
+    assert summary["gateway"] == "dynamixel"
+    assert summary["report_state"] == "settled"
+    assert abs(summary["error_pct"]) <= 3.0

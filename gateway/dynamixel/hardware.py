@@ -192,9 +192,7 @@ class DynamixelArm:
         if self.bus is not None and self.state in (Lifecycle.ACTIVE, Lifecycle.ERROR):
             try:
                 if self.config.safe_state == "hold" and self.state is Lifecycle.ACTIVE:
-                    q, _, _ = self.read()
-                    self._write_units(self._units(self.robot.gravity_torque(q)))
-                    time.sleep(self.config.hold_before_off_s)
+                    self._hold(self.config.hold_before_off_s)
                 for device_id in self.ids:
                     self.bus.write(device_id, ct.TORQUE_ENABLE, 0)
             except ProtocolError as e:
@@ -247,6 +245,16 @@ class DynamixelArm:
         return found
 
     # -- internals --------------------------------------------------------------------------------
+
+    def _hold(self, duration_s: float, period_s: float = 0.004) -> None:
+        """Gravity hold, refreshed every period so that the Bus Watchdog keeps seeing traffic."""
+        end = time.monotonic() + duration_s
+        while True:
+            q, _, _ = self.read()
+            self._write_units(self._units(self.robot.gravity_torque(q)))
+            if time.monotonic() >= end:
+                return
+            time.sleep(period_s)
 
     def _bring_up(self) -> None:
         assert self.bus is not None
