@@ -1,9 +1,13 @@
 """The bus master: Protocol 2.0 transactions over a serial port, with faults classified and counted.
 
-Written lean on pyserial rather than wrapping the official ``dynamixel-sdk``: the SDK's
-PortHandler busy-polls ``in_waiting`` in a loop until its timeout (one core at 100% for the length
-of every reply), while ``serial.Serial.read(n)`` with a timeout blocks in the kernel until n bytes
-or the deadline. bench/dynamixel_bus.py measures both. The SDK is still used, in the tests, as the
+Written lean on pyserial rather than wrapping the official ``dynamixel-sdk``. The SDK's
+PortHandler busy-polls the port while it waits for a reply; ``serial.Serial.read(n)`` with a
+timeout blocks in the kernel until n bytes or the deadline. bench/dynamixel_bus.py measures both on
+the emulated bus (a pty, 7 motors, 250 Hz): the same cycle time at the median (0.65 vs 0.50 ms),
+a p99 half the SDK's (1.2 vs 2.6 ms) and a little less CPU (11.8 vs 13.2% of a core). A pty answers
+at once; on a real 1 Mbps bus each cycle waits ~2 ms of wire time plus the 1 ms latency timer, time
+the SDK spends spinning and this bus sleeps. The lean code also gives us the fault classification
+and exact-length reads with a computed timeout. The SDK is still used, in the tests, as the
 independent client that proves the emulator speaks the real protocol.
 
 Every read asks for an exact number of bytes with a timeout computed from the reply's length, the

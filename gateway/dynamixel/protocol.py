@@ -152,12 +152,15 @@ def read_packet(read: Callable[[int], bytes]) -> Packet:
 
     Bytes before a header are skipped (a bus can carry leftovers of a corrupted reply).
     """
-    window = b""
-    skipped = 0
+    # Fast path: a well-formed reply starts with the header, read in one call.
+    window = read(4)
+    skipped = len(window)
+    if not window:
+        raise ReplyTimeoutError("no reply")
     while window != HEADER:
         byte = read(1)
         if not byte:
-            raise ReplyTimeoutError("no reply" if not window else f"timeout inside a header ({window!r})")
+            raise ReplyTimeoutError(f"timeout inside a header ({window!r})")
         window = (window + byte)[-4:]
         skipped += 1
         if skipped > MAX_PACKET_LENGTH:
