@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,54 +12,22 @@ from pathlib import Path
 import msgpack
 import pytest
 import zenoh
+from stack_helpers import GRASP_POSE, free_port, plain_session, query_report, stack_config
 
 from deploy.client import SERVICES, StackClient
 from deploy.config import DeploymentConfig, load_config
 from deploy.demo import DemoOptions, run_demo
 from deploy.supervisor import Supervisor
-from shared.profiles import load_profile
 from shared.zenoh_session import open_session
 
-GRASP_POSE = load_profile("justina").grasp_pose
 DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _config(port: int, **gateway: object) -> DeploymentConfig:
-    endpoint = f"tcp/127.0.0.1:{port}"
-    return DeploymentConfig.model_validate({
-        "zenoh": {"connect": [endpoint]},
-        "supervisor": {"router_listen": [endpoint]},
-        "gateway": {"mode": "lockstep", **gateway},
-    })
-
-
-def _plain_session(port: int) -> zenoh.Session:
-    """A Zenoh session built from docs/interfaces.md alone, no armscale code."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
-
-
-def _query(session: zenoh.Session, key: str = "armscale/justina/mass") -> dict | None:
-    for reply in session.get(key, timeout=2.0):
-        if reply.ok is not None:
-            return msgpack.unpackb(reply.ok.payload.to_bytes())
-    return None
 
 
 def _wait_report(session: zenoh.Session, done, timeout_s: float) -> dict:
     deadline = time.monotonic() + timeout_s
     report = None
     while time.monotonic() < deadline:
-        report = _query(session)
+        report = query_report(session)
         if report is not None and done(report):
             return report
         time.sleep(0.25)
@@ -76,7 +42,7 @@ def test_shipped_deployment_files_validate():
 
 def test_demo_is_accurate(tmp_path):
     plot = tmp_path / "demo.png"
-    summary = run_demo(_config(_free_port()), DemoOptions(mass_kg=0.25, live=False, plot=plot))
+    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, live=False, plot=plot))
     assert summary["report_state"] == "settled"
     assert abs(summary["error_pct"]) <= 2.0
     for key in ("true_mass_kg", "estimated_mass_kg", "stop_time_s", "settle_time_s", "overshoot_pct", "method"):
@@ -96,8 +62,8 @@ MALFORMED = [
 
 
 def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
-    port = _free_port()
-    with Supervisor(_config(port, initial_payload_kg=0.25)), _plain_session(port) as session:
+    port = free_port()
+    with Supervisor(stack_config(port, initial_payload_kg=0.25)), plain_session(port) as session:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
         # Garbage on every key a service listens to is dropped; the stack goes on as if nothing came.
         for key in ("goal", "sim/payload", "torque_command", "joint_state", "estimate/state", "estimate/mass"):
@@ -113,15 +79,15 @@ def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
 
 def test_two_machines_by_config_alone():
     """The gateway in one supervisor with the router, the rest in another that only connects to it."""
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    arm = _config(port, initial_payload_kg=0.25)
+    arm = stack_config(port, initial_payload_kg=0.25)
     arm.supervisor.services = ["gateway"]
     main = DeploymentConfig.model_validate({
         "zenoh": {"connect": [endpoint]}, "gateway": {"mode": "lockstep"},
         "supervisor": {"router_listen": [], "services": ["estimator", "controller", "reporter"]},
     })
-    with Supervisor(arm), Supervisor(main), _plain_session(port) as session:
+    with Supervisor(arm), Supervisor(main), plain_session(port) as session:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
         session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
         report = _wait_report(session, lambda r: r["state"] == "settled", timeout_s=40)
@@ -129,8 +95,8 @@ def test_two_machines_by_config_alone():
 
 
 def test_grasp_then_release_through_sim_payload():
-    port = _free_port()
-    with Supervisor(_config(port)), _plain_session(port) as session:
+    port = free_port()
+    with Supervisor(stack_config(port)), plain_session(port) as session:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
         session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
         _wait_report(session, lambda r: r["state"] == "no_object", timeout_s=40)
@@ -144,9 +110,9 @@ def test_grasp_then_release_through_sim_payload():
 
 
 def test_killed_estimator_is_restarted_and_reports_resume():
-    port = _free_port()
-    config = _config(port, initial_payload_kg=0.25)
-    with Supervisor(config) as supervisor, _plain_session(port) as session:
+    port = free_port()
+    config = stack_config(port, initial_payload_kg=0.25)
+    with Supervisor(config) as supervisor, plain_session(port) as session:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
         session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
         before = _wait_report(session, lambda r: r["state"] == "settled", timeout_s=40)
@@ -185,7 +151,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_sigint_stops_armscale_up_with_no_process_left(tmp_path):
-    port = _free_port()
+    port = free_port()
     path = tmp_path / "deploy.toml"
     path.write_text(
         f'[zenoh]\nconnect = ["tcp/127.0.0.1:{port}"]\n[supervisor]\nrouter_listen = ["tcp/127.0.0.1:{port}"]\n'
@@ -193,7 +159,7 @@ def test_sigint_stops_armscale_up_with_no_process_left(tmp_path):
     up = subprocess.Popen([sys.executable, "-m", "deploy.cli", "up", "--config", str(path)],
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        with open_session(_config(port).zenoh) as session:
+        with open_session(stack_config(port).zenoh) as session:
             StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
         children = _children(up.pid)
         assert len(children) == len(SERVICES)
@@ -217,7 +183,7 @@ def test_service_exits_2_on_bad_config_or_no_zenoh(tmp_path, module):
     assert proc.returncode == 2
     assert "estimator.method" in proc.stderr and "Traceback" not in proc.stderr
     unreachable = tmp_path / "unreachable.toml"
-    unreachable.write_text(f'[zenoh]\nconnect = ["tcp/127.0.0.1:{_free_port()}"]\nconnect_timeout_s = 0.5\n')
+    unreachable.write_text(f'[zenoh]\nconnect = ["tcp/127.0.0.1:{free_port()}"]\nconnect_timeout_s = 0.5\n')
     proc = subprocess.run([sys.executable, "-m", module, "--config", str(unreachable)], capture_output=True,
                           text=True, timeout=60)
     assert proc.returncode == 2
@@ -226,7 +192,7 @@ def test_service_exits_2_on_bad_config_or_no_zenoh(tmp_path, module):
 
 def test_demo_on_the_emulated_dynamixel_bus_is_accurate():
     """The whole stack with the Dynamixel gateway on a pty, the emulator backed by the plant."""
-    summary = run_demo(_config(_free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", live=False))
+    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", live=False))
     assert summary["gateway"] == "dynamixel"
     assert summary["report_state"] == "settled"
     assert abs(summary["error_pct"]) <= 3.0

@@ -1,0 +1,167 @@
+"""The Dynamixel hardware interface and gateway against the emulated bus, faults injected one by one."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from stack_helpers import GRASP_POSE, free_port, plain_session, query_report
+
+from deploy.client import SERVICES, StackClient
+from deploy.config import DeploymentConfig
+from deploy.supervisor import Supervisor
+from gateway.dynamixel import control_table as ct
+from gateway.dynamixel.emulator import DEFAULT_MODELS, DynamixelEmulator, FaultConfig
+from gateway.dynamixel.hardware import DynamixelArm, DynamixelConfig, HardwareError, JointConfig, Lifecycle
+from gateway.dynamixel.protocol import CrcError, FramingError, ReplyTimeoutError
+from shared.profiles import load_profile, load_robot
+
+JOINTS = [JointConfig(id=i + 1, model=m) for i, m in enumerate(DEFAULT_MODELS["justina"])]
+
+
+@pytest.fixture
+def emulator():
+    with DynamixelEmulator("justina", 0.25, held_until_torque=True) as emulated:
+        yield emulated
+
+
+@pytest.fixture
+def robot():
+    return load_robot(load_profile("justina"))
+
+
+def _arm(robot, port: str, **settings: object) -> DynamixelArm:
+    arm = DynamixelArm(robot, DynamixelConfig(port=port, joints=JOINTS, **settings))
+    arm.configure()
+    return arm
+
+
+def test_configure_touches_no_hardware_and_validates(robot):
+    arm = DynamixelArm(robot, DynamixelConfig(port="/dev/does-not-exist", joints=JOINTS))
+    arm.configure()
+    assert arm.state is Lifecycle.INACTIVE and arm.bus is None
+    with pytest.raises(HardwareError, match="3 joints configured"):
+        DynamixelArm(robot, DynamixelConfig(joints=JOINTS[:3])).configure()
+    with pytest.raises(HardwareError, match="unknown motor models"):
+        DynamixelArm(robot, DynamixelConfig(default_model="AX-12")).configure()
+    with pytest.raises(HardwareError, match="cannot open /dev/does-not-exist"):
+        arm.activate()
+
+
+def test_activate_sets_current_mode_watchdog_and_holds_on_gravity(emulator, robot):
+    arm = _arm(robot, emulator.port_path, bus_watchdog_s=0.1)
+    q0 = arm.activate()
+    assert arm.state is Lifecycle.ACTIVE
+    for motor_id in arm.ids:
+        assert emulator.read_register(motor_id, ct.OPERATING_MODE) == ct.OPERATING_MODE_CURRENT
+        assert emulator.read_register(motor_id, ct.TORQUE_ENABLE) == 1
+        assert emulator.read_register(motor_id, ct.BUS_WATCHDOG) == 5
+    hold = robot.gravity_torque(q0)
+    for _ in range(125):  # 0.5 s of the gateway's cycle on gravity hold
+        q, _, tau = arm.read()
+        arm.write(hold)
+        time.sleep(0.004)
+    assert np.max(np.abs(q - q0)) < 0.05  # the 0.25 kg object makes it sag a little, no more
+    assert np.allclose(tau, arm.write(hold), atol=0.05)  # Present Current is the torque it was told
+    arm.deactivate()
+    assert arm.state is Lifecycle.INACTIVE
+    assert all(emulator.read_register(motor_id, ct.TORQUE_ENABLE) == 0 for motor_id in arm.ids)
+
+
+def test_wrong_model_number_refuses_to_activate(emulator, robot):
+    joints = [JointConfig(id=j.id, model="XM430-W350") for j in JOINTS]
+    arm = DynamixelArm(robot, DynamixelConfig(port=emulator.port_path, joints=joints))
+    arm.configure()
+    with pytest.raises(HardwareError, match="model number 321, configured as XM430-W350"):
+        arm.activate()
+
+
+@pytest.mark.parametrize(
+    ("faults", "error", "kind"),
+    [
+        (FaultConfig(crc_corruption=1.0), CrcError, "crc"),
+        # The last motor's reply cut short: nothing follows it, so the read times out. (Cut short mid-SYNC_READ,
+        # the next motor's reply runs into it and the CRC fails instead, as on a real bus.)
+        (FaultConfig(truncated=1.0, ids=frozenset({7})), ReplyTimeoutError, "timeout"),
+        (FaultConfig(late_ms=30.0), ReplyTimeoutError, "timeout"),
+        (FaultConfig(silence=True), ReplyTimeoutError, "timeout"),
+        (FaultConfig(wrong_id=1.0), FramingError, "framing"),
+    ],
+)
+def test_each_fault_is_classified_counted_and_retried(emulator, robot, faults, error, kind):
+    arm = _arm(robot, emulator.port_path, retries=2, bus_watchdog_s=0.0)
+    arm.activate()
+    emulator.faults = faults
+    with pytest.raises(error):
+        arm.read()
+    assert arm.bus is not None
+    assert arm.bus.faults[kind] >= 3  # the first try and both retries
+    emulator.faults = FaultConfig()
+    time.sleep(0.05)
+    q, _, _ = arm.read()  # the bus is fine again
+    assert np.all(np.isfinite(q))
+    arm.deactivate()
+
+
+def test_overload_alert_is_read_from_hardware_error_status(emulator, robot):
+    arm = _arm(robot, emulator.port_path, bus_watchdog_s=0.0)
+    arm.activate()
+    emulator.trip_overload([3])
+    arm.read()
+    assert arm.bus is not None and arm.bus.alerts == {3} and arm.bus.faults["alert"] >= 1
+    assert arm.hardware_errors() == {3: ["overload error"]}
+    arm.deactivate()
+
+
+def _dynamixel_stack(port: int, device: str) -> DeploymentConfig:
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return DeploymentConfig.model_validate({
+        "zenoh": {"connect": [endpoint]}, "supervisor": {"router_listen": [endpoint]},
+        "gateway": {"kind": "dynamixel", "dynamixel": {
+            "port": device, "joints": [j.model_dump() for j in JOINTS], "fault_budget_s": 0.3,
+        }},
+    })
+
+
+def _wait(predicate, timeout_s: float):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"not within {timeout_s} s")
+
+
+def test_fault_budget_then_recovery_and_unplugged_port(tmp_path):
+    """Silence past the budget stops the gateway; an unplugged and replugged port is found again."""
+    link = tmp_path / "ttyDXL"
+    first = DynamixelEmulator("justina", 0.25, held_until_torque=True).start()
+    os.symlink(first.port_path, link)
+    port = free_port()
+    try:
+        with Supervisor(_dynamixel_stack(port, str(link))), plain_session(port) as session:
+            StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+            session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
+            _wait(lambda: (r := query_report(session)) and r["state"] == "settled", 40)
+            # The bus goes silent: past the 0.3 s budget the gateway stops publishing, reports go invalid.
+            first.faults = FaultConfig(silence=True)
+            _wait(lambda: (r := query_report(session)) and r["state"] == "invalid", 10)
+            first.faults = FaultConfig()
+            _wait(lambda: (r := query_report(session)) and r["state"] in ("settled", "estimating"), 20)
+            # The adapter is unplugged: the device vanishes; then a motor bus comes back at the same path.
+            first.stop()
+            link.unlink()
+            _wait(lambda: (r := query_report(session)) and r["state"] == "invalid", 10)
+            second = DynamixelEmulator("justina", 0.25, held_until_torque=True).start()
+            os.symlink(second.port_path, link)
+            try:
+                resumed = _wait(lambda: (r := query_report(session)) and r["state"] != "invalid" and r, 30)
+                assert resumed["robot"] == "justina"
+            finally:
+                second.stop()
+    finally:
+        first.stop()
