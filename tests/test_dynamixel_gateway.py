@@ -165,3 +165,19 @@ def test_fault_budget_then_recovery_and_unplugged_port(tmp_path):
                 second.stop()
     finally:
         first.stop()
+
+
+def test_watchdog_stops_the_motors_when_the_master_stalls_and_rearming_restores_them(emulator, robot):
+    arm = _arm(robot, emulator.port_path, bus_watchdog_s=0.1)
+    q0 = arm.activate()
+    hold = robot.gravity_torque(q0)
+    arm.write(hold)
+    time.sleep(0.25)  # the master stalls past the 100 ms watchdog
+    assert emulator.read_register(1, ct.BUS_WATCHDOG) == 255  # the watchdog error: Goal Current refused
+    arm.rearm_watchdog()
+    assert all(emulator.read_register(motor_id, ct.BUS_WATCHDOG) == 5 for motor_id in arm.ids)
+    arm.write(hold)
+    time.sleep(0.02)
+    _, _, tau = arm.read()
+    assert np.allclose(tau, arm.write(hold), atol=0.05)
+    arm.deactivate()

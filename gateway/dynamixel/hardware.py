@@ -235,6 +235,15 @@ class DynamixelArm:
         self._write_units(units)
         return self.direction * units * self.nm_per_unit
 
+    def rearm_watchdog(self) -> None:
+        """After the master itself stalled past the Bus Watchdog, the motors have stopped and refuse Goal
+        Current until the watchdog is written 0; write 0, then the configured time again."""
+        assert self.bus is not None
+        watchdog = round(self.config.bus_watchdog_s / ct.BUS_WATCHDOG_UNIT_S)
+        for device_id in self.ids:
+            self._retry(lambda d=device_id: self.bus.write(d, ct.BUS_WATCHDOG, 0))
+            self._retry(lambda d=device_id: self.bus.write(d, ct.BUS_WATCHDOG, watchdog))
+
     def hardware_errors(self) -> dict[int, list[str]]:
         """Hardware Error Status of the motors that raised their Alert, decoded."""
         assert self.bus is not None

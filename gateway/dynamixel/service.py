@@ -52,6 +52,8 @@ class DynamixelGateway:
         self.command: TorqueCommand | None = None
         self.hold_cycles = 0
         self.faulty_cycles = 0
+        self.watchdog_rearms = 0
+        self._last_write = time.monotonic()
 
     def run(self, stop: StopFlag) -> int:
         try:
@@ -73,9 +75,10 @@ class DynamixelGateway:
         finally:
             self.arm.deactivate()
             bus = self.arm.bus
-            self.log.info("stopping: arm made safe (%s) and torque off; faults %s; %d hold cycles, %d rejected",
-                          self.config.gateway.dynamixel.safe_state, dict(bus.faults) if bus else {},
-                          self.hold_cycles, self.rejects.total)
+            self.log.info("stopping: arm made safe (%s) and torque off; faults %s; %d hold cycles, %d watchdog "
+                          "re-arms, %d rejected", self.config.gateway.dynamixel.safe_state,
+                          dict(bus.faults) if bus else {}, self.hold_cycles, self.watchdog_rearms,
+                          self.rejects.total)
             token.undeclare()
             subscriber.undeclare()
             publisher.undeclare()
@@ -93,11 +96,21 @@ class DynamixelGateway:
             return
         self.command = None  # nothing from before the outage is ever applied
         self.faulty_cycles = 0
+        self._last_write = time.monotonic()
         self.log.info("motors %s active in current mode, holding on gravity", self.arm.ids)
 
     def _cycle(self, publisher, started: float) -> None:
         cycle_start = time.monotonic()
+        watchdog_s = self.config.gateway.dynamixel.bus_watchdog_s
         try:
+            if watchdog_s and cycle_start - self._last_write > 0.9 * watchdog_s:
+                # This process stalled (a loaded machine, a GC pause) long enough for the motors' own
+                # watchdog to stop them: re-arm it and restart from gravity hold, not from the old command.
+                self.log.warning("no Goal Current for %.0f ms (over the %.0f ms Bus Watchdog): re-arming it, "
+                                 "holding on gravity", 1e3 * (cycle_start - self._last_write), 1e3 * watchdog_s)
+                self.arm.rearm_watchdog()
+                self.command = None
+                self.watchdog_rearms += 1
             q, _, tau = self.arm.read()
             if self.arm.bus is not None and self.arm.bus.alerts:
                 causes = self.arm.hardware_errors()
@@ -110,6 +123,7 @@ class DynamixelGateway:
                                             tau=tau.tolist(), safe_state="active")))
             self._drain(self.seq, until=cycle_start + ANSWER_WAIT * self.period)
             self.arm.write(self._torque(q))
+            self._last_write = time.monotonic()
             self.faulty_cycles = 0
         except ProtocolError as e:
             self.faulty_cycles += 1

@@ -99,14 +99,10 @@ class SimGateway:
 
     def _drain(self, until: float, seq: int) -> None:
         """Handle messages until the wall-clock time ``until``."""
-        while True:
-            remaining = until - time.monotonic()
-            item = self.inbox.get(timeout_s=max(remaining, 0.0)) if remaining > 0 else self.inbox.get(0.0)
-            if item is None:
-                if time.monotonic() >= until:
-                    return
-                continue
-            self._handle(*item, seq=seq)
+        while (remaining := until - time.monotonic()) > 0:
+            item = self.inbox.get(timeout_s=remaining)
+            if item is not None:
+                self._handle(*item, seq=seq)
 
     def _await_answer(self, seq: int, stop: StopFlag) -> None:
         deadline = time.monotonic() + self.config.gateway.lockstep_timeout_s
