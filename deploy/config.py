@@ -51,7 +51,7 @@ class ReporterConfig(BaseModel):
         default=0.5, gt=0, le=60, description="settled: the estimate stays within 2σ of its window mean this long, s."
     )
     stale_after_s: float = Field(
-        default=0.5, gt=0, le=60, description="invalid: no estimate/mass for this long (gateway-clock or wall), s."
+        default=0.5, gt=0, le=60, description="invalid: no estimate/mass for this long (wall clock), s."
     )
     no_object_kg: float = Field(default=0.01, ge=0, le=10, description="Below max(this, 3σ) is no object, kg.")
     publish_rate_hz: float = Field(default=10.0, gt=0, le=1000, description="Rate of the `mass` publication, Hz.")
