@@ -130,3 +130,9 @@ def test_summary_definitions_on_a_built_trace():
     assert s["settle_time_s"] == pytest.approx(1.5 - 0.99, abs=2 * dt)
     assert s["overshoot_pct"] == pytest.approx(20.0)
     assert s["error_pct"] == pytest.approx(0.4)
+
+
+def test_momentum_observer_baseline_runs_end_to_end():
+    s = _summary({"estimator": {"method": "momentum"}, "duration_s": 10.0})
+    assert s["method"] == "momentum"
+    assert abs(s["error_pct"]) <= 2.0

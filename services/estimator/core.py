@@ -8,6 +8,10 @@ Methods (``EstimatorConfig.method``):
 * ``smo`` - the same SMO, but all joints at once by least squares, τ_o ≈ m·J_cᵀ(g − c̈). Both sides
   go through the *same* Butterworth (LP[M·z2] ≈ m·LP[y]); filtering only τ_o, as the paper does,
   pairs a signal delayed by the filter's ~0.4 s group delay with an undelayed regressor.
+* ``momentum`` - the baseline of industry: De Luca's generalized-momentum observer
+  (services/estimator/momentum.py) gives r ≈ τ_ext through a first-order filter of gain K_O; the
+  payload regressor goes through the very same observer structure, and the same recursive least
+  squares as ``lsq`` solves r ≈ m·y_f.
 * ``lsq`` (default) - recursive least squares on the residual of the empty arm's dynamics, taken
   straight from the samples, in momentum form so that no acceleration is differentiated out of
   the encoder (Ṁ = C + Cᵀ turns M·q̈ + C·q̇ into d/dt(M·q̇) − Cᵀ·q̇):
@@ -47,12 +51,13 @@ from services.estimator.mass import (
     select_paper_joint,
     wrist_pitch_geometry,
 )
+from services.estimator.momentum import GeneralizedMomentumObserver
 from services.estimator.smo import SMOConfig, SuperTwistingObserver
 from shared.payload import Payload
 from shared.robot_model import RobotModel
 
-Method = Literal["lsq", "smo", "paper"]
-METHODS: tuple[str, ...] = ("lsq", "smo", "paper")
+Method = Literal["lsq", "smo", "paper", "momentum"]
+METHODS: tuple[str, ...] = ("lsq", "smo", "paper", "momentum")
 Estimate = tuple[np.ndarray, float | None, float, str]
 """(τ_o (n,) N·m, mass kg or None, σ kg, reason)."""
 
@@ -93,6 +98,9 @@ class EstimatorConfig(BaseModel):
     moving_speed: float = Field(
         default=0.05, gt=0, le=10,
         description="A still arm moves again once any |q̂̇| exceeds this, rad/s (hysteresis against dither).",
+    )
+    momentum_gain: float = Field(
+        default=10.0, gt=0, lt=250, description="momentum: observer gain K_O, 1/s (K_O·h must stay below 1)."
     )
     lsq_cutoff_hz: float = Field(default=2.0, gt=0, le=100, description="lsq: Butterworth cutoff on the residual, Hz.")
     lsq_memory_s: float = Field(default=2.0, gt=0, le=3600, description="lsq: forgetting time constant of the RLS, s.")
@@ -188,6 +196,11 @@ class MassEstimator:
         self.residual_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 4 * n, order=2)
         self.unit_payload_robot = robot.with_payload(Payload(mass_kg=1.0, frame=grasp.frame, com_offset=grasp.offset))
         self._momenta_prev = np.zeros(2 * n)
+        self.momentum_observer = GeneralizedMomentumObserver(robot, config.momentum_gain, sample_period_s)
+        self._momentum_ready = False
+        self._unit_s = np.zeros(n)
+        self._unit_known_prev = np.zeros(n)
+        self._unit_p_prev = np.zeros(n)
         self.paper_joint = select_paper_joint(robot, reference_pose, grasp) if config.method == "paper" else None
         self.min_regressor = float(np.linalg.norm(robot.gravity)) * config.min_lever_m
         self._fault_torque = np.zeros(n)
@@ -209,6 +222,7 @@ class MassEstimator:
         residual, _ = self._momentum_terms(sample.q, np.zeros(n), self.robot.gravity_torque(sample.q))
         self.residual_filter.reset(np.concatenate([residual, np.zeros(2 * n)]))
         self._momenta_prev = np.zeros(2 * n)
+        self._momentum_ready = False
         self._fault_torque = np.zeros(n)
         self._fault_mass = 0.0
         self._still = False
@@ -230,9 +244,11 @@ class MassEstimator:
             tau_o, mass, std, reason = self._paper(sample.q)
         elif method == "smo":
             tau_o, mass, std, reason = self._smo_least_squares(sample.q)
+        elif method == "momentum":
+            tau_o, mass, std, reason = self._momentum_observer_least_squares(sample.q, tau)
         else:
             tau_o, mass, std, reason = self._momentum_least_squares(sample.q, tau)
-        if method == "lsq" and self.config.payload_compensation:
+        if method in ("lsq", "momentum") and self.config.payload_compensation:
             self._update_fault_torque(mass, std, reason)
         publishable = max(self.config.max_relative_std * abs(mass or 0.0), self.config.std_floor_kg)
         if method != "paper" and mass is not None and std > publishable:
@@ -300,6 +316,42 @@ class MassEstimator:
         if self.rls.count < self.config.lsq_min_samples:
             return tau_o, None, math.inf, "settling"
         return tau_o, self.rls.mass_kg, self.rls.std_kg, self._motion_reason()
+
+    def _momentum_observer_least_squares(self, q: np.ndarray, tau: np.ndarray) -> Estimate:
+        # The same window-centre pairing as lsq: the slope is the velocity half a window ago.
+        self._window_centre.append((q, tau))
+        q_centre, tau_centre = self._window_centre[0]
+        if self.velocity_filter.count < self.velocity_filter.weights.size:
+            return np.zeros(self.robot.n), None, math.inf, "settling"
+        v = self.velocity
+        unit_known, unit_p = self._unit_payload_terms(q_centre, v)
+        if not self._momentum_ready:
+            self.momentum_observer.reset(q_centre, v)
+            self._unit_s[:] = 0.0
+            self._unit_known_prev, self._unit_p_prev = unit_known, unit_p
+            self._momentum_ready = True
+            return np.zeros(self.robot.n), None, math.inf, "settling"
+        r = self.momentum_observer.update(q_centre, v, tau_centre)
+        # The regressor through the observer's own discretization: per kilogram, the payload obeys
+        # ṗ₁ = C₁ᵀq̇ − G₁ − y, and y_f = K_O·s_y follows y as r follows τ_ext (momentum.py).
+        h, gain = self.h, self.momentum_observer.gain
+        regressor = gain * self._unit_s
+        self._unit_s += -(unit_p - self._unit_p_prev) + h * (0.5 * (self._unit_known_prev + unit_known) - regressor)
+        self._unit_known_prev, self._unit_p_prev = unit_known, unit_p
+        regressor = gain * self._unit_s
+        self.rls.update(r, regressor)
+        if self.rls.mean_regressor_norm < self.min_regressor:
+            return r, None, math.inf, "ill_conditioned"
+        if self.rls.count < self.config.lsq_min_samples:
+            return r, None, math.inf, "settling"
+        return r, self.rls.mass_kg, self.rls.std_kg, self._motion_reason()
+
+    def _unit_payload_terms(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What 1 kg at the grasp point adds to Cᵀq̇ − G, and to the momentum M·q̇ (n,) each."""
+        robot, unit = self.robot, self.unit_payload_robot
+        coriolis = unit.coriolis_matrix(q, v) - robot.coriolis_matrix(q, v)
+        known = coriolis.T @ v - (unit.gravity_torque(q) - robot.gravity_torque(q))
+        return known, (unit.mass_matrix(q) - robot.mass_matrix(q)) @ v
 
     def _update_fault_torque(self, mass: float | None, std: float, reason: str) -> None:
         """Hold the last confident still-arm mass and give the EKF its weight at the EKF's own pose.
