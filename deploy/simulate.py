@@ -55,6 +55,9 @@ class SimulationConfig(BaseModel):
     hold_before_s: float = Field(
         default=0.5, ge=0, le=3600, description="Time the arm holds still at home before it moves, s."
     )
+    payload_changes: list[tuple[float, float]] = Field(
+        default_factory=list, description="(time s, new mass kg) grasps and releases during the run (0 releases)."
+    )
     plant: PlantConfig = Field(default_factory=PlantConfig, description="Plant sampling and sensors.")
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator settings.")
 
@@ -82,6 +85,7 @@ class Trace:
     mass: list[float] = field(default_factory=list)
     std: list[float] = field(default_factory=list)
     reason: list[str] = field(default_factory=list)
+    payload_changes: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -134,7 +138,10 @@ def run(config: SimulationConfig) -> SimulationResult:
     tick = estimator.reset(sample)
     trace = Trace()
     steps = round(config.duration_s / plant.dt)
+    changes = sorted(config.payload_changes)
     for _ in range(steps):
+        while changes and sample.stamp_s >= changes[0][0]:
+            plant.set_payload(payload.model_copy(update={"mass_kg": changes.pop(0)[1]}))
         q_d, v_d, _ = trajectory.sample(sample.stamp_s)
         command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d, tick.confident_mass_kg)
         sample = plant.step(command.tau)
@@ -152,13 +159,16 @@ def run(config: SimulationConfig) -> SimulationResult:
         trace.mass.append(math.nan if tick.mass_kg is None else tick.mass_kg)
         trace.std.append(tick.std_kg)
         trace.reason.append(tick.reason)
-    summary = summarize(trace, config.mass_kg)
+        trace.payload_changes.append(tick.payload_changes)
+    final_mass = sorted(config.payload_changes)[-1][1] if config.payload_changes else config.mass_kg
+    summary = summarize(trace, final_mass)
     summary.update(
         method=config.estimator.method,
         robot=profile.name,
         param_error=config.param_error,
         seed=config.seed,
         trajectory_duration_s=round(trajectory.duration, 4),
+        payload_changes_detected=trace.payload_changes[-1] if trace.payload_changes else 0,
         torque_clamped_ticks=controller.clamp_count,
     )
     if config.estimator.method == "paper" and estimator.paper_joint is not None:

@@ -46,6 +46,10 @@ class Keys:
         return self.key("mass")
 
     @property
+    def event(self) -> str:
+        return self.key("event")
+
+    @property
     def goal(self) -> str:
         return self.key("goal")
 

@@ -383,3 +383,19 @@ def test_wrist_pitch_geometry_matches_hand_trigonometry(justina):
             torque = float(axis.axis @ np.cross(r, robot.gravity))  # per kg
             geometry = wrist_pitch_geometry(robot, q, joint, grasp)
             assert -geometry.g_eff * geometry.lever_m * math.sin(geometry.theta_rad) == pytest.approx(torque, abs=1e-10)
+
+
+def test_payload_change_detector_needs_two_outlier_blocks_on_one_side():
+    from services.estimator.mass import PayloadChangeDetector
+
+    detector = PayloadChangeDetector(min_change_kg=0.02, sigmas=6.0)
+    # σ 5 g: the threshold is max(20 g, 30 g) = 30 g around 0.25 kg.
+    assert not detector.test(0.27, 0.25, 0.005)  # inside
+    assert not detector.test(0.29, 0.25, 0.005)  # first outlier
+    assert not detector.test(0.21, 0.25, 0.005)  # the other side: a new run, not a change
+    assert detector.test(0.20, 0.25, 0.005)  # second low one in a row
+    assert detector.reference_kg == 0.25
+    # Within a run the reference and σ from before it hold, however the running values drift.
+    assert not detector.test(0.50, 0.25, 0.005)
+    assert detector.test(0.50, 0.30, 0.10)
+    assert not detector.test(0.30, 0.25, math.inf)  # no σ yet: no test

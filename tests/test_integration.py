@@ -98,6 +98,10 @@ def test_grasp_then_release_through_sim_payload():
     port = free_port()
     with Supervisor(stack_config(port)), plain_session(port) as session:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        events: list[dict] = []
+        subscriber = session.declare_subscriber(
+            "armscale/justina/event", lambda sample: events.append(msgpack.unpackb(sample.payload.to_bytes()))
+        )
         session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
         _wait_report(session, lambda r: r["state"] == "no_object", timeout_s=40)
         session.put("armscale/justina/sim/payload", msgpack.packb({"mass_kg": 0.3}))
@@ -107,6 +111,10 @@ def test_grasp_then_release_through_sim_payload():
         session.put("armscale/justina/sim/payload", msgpack.packb({"mass_kg": 0}))
         released = _wait_report(session, lambda r: r["state"] == "no_object", timeout_s=40)
         assert released["stamp"] > grasped["stamp"]
+        assert [e["kind"] for e in events] == ["grasp", "release"]
+        assert events[0]["mass_after_kg"] == pytest.approx(0.3, abs=0.05)
+        assert grasped["stamp"] - events[0]["stamp"] < 3.0  # detected, re-estimated and settled within 3 s
+        subscriber.undeclare()
 
 
 def test_killed_estimator_is_restarted_and_reports_resume():

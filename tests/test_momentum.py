@@ -9,6 +9,7 @@ the point Jacobian (m·J_cᵀ g), RNEA on the true accelerations, and the first-
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -189,7 +190,7 @@ def test_observer_tracks_the_filtered_external_torque_of_a_moving_payload(justin
 )
 def test_constructor_rejects_bad_gains_and_periods(justina, gain, period, message):
     _, robot = justina
-    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    with pytest.raises(ValueError, match=re.escape(message)):
         GeneralizedMomentumObserver(robot, gain, period)
 
 

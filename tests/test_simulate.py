@@ -136,3 +136,24 @@ def test_momentum_observer_baseline_runs_end_to_end():
     s = _summary({"estimator": {"method": "momentum"}, "duration_s": 10.0})
     assert s["method"] == "momentum"
     assert abs(s["error_pct"]) <= 2.0
+
+
+def test_grasp_and_release_are_detected_and_the_estimate_restarts():
+    import numpy as np
+
+    result = run(SimulationConfig(duration_s=20.0, payload_changes=[(8.0, 0.5), (14.0, 0.0)]))
+    trace = result.trace
+    t = np.array(trace.t)
+    changes = np.array(trace.payload_changes)
+    detected = t[1:][np.diff(changes) > 0]
+    assert len(detected) == 2
+    assert 8.0 < detected[0] < 9.0 and 14.0 < detected[1] < 15.0
+    mass = np.array(trace.mass)
+    after_grasp = mass[(t > 9.5) & (t < 14.0)]
+    assert np.nanmax(np.abs(after_grasp - 0.5)) < 0.01  # within 2% of the new mass 1.5 s after the grasp
+    assert abs(result.summary["estimated_mass_kg"]) < 0.005
+
+
+@pytest.mark.parametrize("case", ["justina_default", "katana_0.1", "katana_0.2"])
+def test_no_false_grasp_or_release_without_a_change(summaries, case):
+    assert summaries[case]["payload_changes_detected"] == 0

@@ -45,6 +45,7 @@ from services.estimator.ekf import EKFConfig, ExtendedKalmanFilter
 from services.estimator.lowpass import ButterworthLowpass, WindowedSlope
 from services.estimator.mass import (
     GraspPoint,
+    PayloadChangeDetector,
     RecursiveMassLeastSquares,
     least_squares_mass,
     paper_mass,
@@ -112,6 +113,12 @@ class EstimatorConfig(BaseModel):
     std_floor_kg: float = Field(
         default=0.005, ge=0, le=10, description="lsq/smo: σ always good enough to publish, kg (light objects)."
     )
+    change_min_kg: float = Field(
+        default=0.02, gt=0, le=100, description="lsq/momentum: smallest payload step a grasp/release test reports, kg."
+    )
+    change_sigmas: float = Field(
+        default=6.0, gt=0, le=100, description="lsq/momentum: grasp/release threshold, in block σ (see mass.py)."
+    )
     min_lever_m: float = Field(
         default=0.03, gt=0, le=10,
         description="No estimate while the object's weight has less leverage than 1 kg at this distance, m.",
@@ -135,6 +142,8 @@ class EstimatorTick:
         confident_mass_kg: the last estimate taken with the arm still whose σ was within 20% of it
             (0 before any), kg: what the EKF's model and the controller's gravity compensation
             assume the arm carries.
+        payload_changes: grasps and releases detected since the start (lsq, momentum).
+        last_change_kg: (mass before, mass after) the latest one, kg; None before any.
     """
 
     stamp_s: float
@@ -147,6 +156,8 @@ class EstimatorTick:
     std_kg: float
     reason: str
     confident_mass_kg: float = 0.0
+    payload_changes: int = 0
+    last_change_kg: tuple[float, float] | None = None
 
 
 class MassEstimator:
@@ -193,6 +204,9 @@ class MassEstimator:
         self.velocity = np.zeros(n)
         self._window_centre: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=window // 2 + 1)
         self.rls = RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s)
+        self.change_detector = PayloadChangeDetector(config.change_min_kg, config.change_sigmas)
+        self.payload_changes = 0
+        self.last_change_kg: tuple[float, float] | None = None
         self.residual_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 4 * n, order=2)
         self.unit_payload_robot = robot.with_payload(Payload(mass_kg=1.0, frame=grasp.frame, com_offset=grasp.offset))
         self._momenta_prev = np.zeros(2 * n)
@@ -255,7 +269,7 @@ class MassEstimator:
             mass, reason = None, "uncertain"
         return EstimatorTick(
             sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), self.smo.q_hat.copy(), self.smo.v_hat.copy(),
-            tau_o, mass, std, reason, self._fault_mass,
+            tau_o, mass, std, reason, self._fault_mass, self.payload_changes, self.last_change_kg,
         )
 
     def _paper(self, q: np.ndarray) -> Estimate:
@@ -310,7 +324,7 @@ class MassEstimator:
         regressor = -(filtered[n : 2 * n] + momenta_rate[n:])
         if self.velocity_filter.count < self.velocity_filter.weights.size:
             return tau_o, None, math.inf, "settling"
-        self.rls.update(tau_o, regressor)
+        self._least_squares_step(tau_o, regressor)
         if self.rls.mean_regressor_norm < self.min_regressor:
             return tau_o, None, math.inf, "ill_conditioned"
         if self.rls.count < self.config.lsq_min_samples:
@@ -339,12 +353,29 @@ class MassEstimator:
         self._unit_s += -(unit_p - self._unit_p_prev) + h * (0.5 * (self._unit_known_prev + unit_known) - regressor)
         self._unit_known_prev, self._unit_p_prev = unit_known, unit_p
         regressor = gain * self._unit_s
-        self.rls.update(r, regressor)
+        self._least_squares_step(r, regressor)
         if self.rls.mean_regressor_norm < self.min_regressor:
             return r, None, math.inf, "ill_conditioned"
         if self.rls.count < self.config.lsq_min_samples:
             return r, None, math.inf, "settling"
         return r, self.rls.mass_kg, self.rls.std_kg, self._motion_reason()
+
+    def _least_squares_step(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
+        """One RLS sample; on a block boundary, the grasp/release test.
+
+        The test runs in motion too: the regressor holds the payload's inertia, so a block taken
+        while the arm moves (it sags when its load changes) is as good as one taken at rest.
+        """
+        reference, block_std = self.rls.mass_kg, self.rls.block_std_kg
+        block_mass = self.rls.update(tau_o, regressor)
+        if block_mass is None:
+            return
+        if self.change_detector.test(block_mass, reference, block_std):
+            # Start again from the data after the step rather than wait for the old mass to wash out.
+            self.payload_changes += 1
+            self.last_change_kg = (float(self.change_detector.reference_kg), float(block_mass))
+            self.rls.reset()
+            self._fault_mass = max(block_mass, 0.0)
 
     def _unit_payload_terms(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """What 1 kg at the grasp point adds to Cᵀq̇ − G, and to the momentum M·q̇ (n,) each."""

@@ -103,6 +103,60 @@ def least_squares_mass(tau_o: np.ndarray, regressor: np.ndarray) -> LeastSquares
     return LeastSquaresMass(mass, math.sqrt(float(residual @ residual) / dof / yy))
 
 
+class PayloadChangeDetector:
+    """A grasp or a release: a step in τ_o, tested as a likelihood ratio on block means.
+
+    Every completed block (0.25 s) of the least squares gives its own mass m_b. Against the
+    estimate m̂ from before it, a block is an outlier when |m_b − m̂| > max(min_change_kg,
+    sigmas·σ_b), σ_b the blocks' own spread before the change: for Gaussian block means this is the
+    generalized likelihood ratio test of "the mass stepped" against "it did not", at a threshold of
+    ``sigmas`` standard deviations. Two outliers in a row on the same side declare a change, which
+    keeps a single disturbed block (a bump, a dither burst) from resetting the estimate.
+    Declared about 0.5 s after the step; a CUSUM would be a little faster on small steps, but needs
+    the step size in advance, which a grasp does not tell.
+    """
+
+    def __init__(self, min_change_kg: float, sigmas: float, blocks_in_a_row: int = 2) -> None:
+        self.reference_kg = math.nan
+        """The mass before the latest declared change, kg."""
+        self.min_change_kg = min_change_kg
+        self.sigmas = sigmas
+        self.blocks_in_a_row = blocks_in_a_row
+        self.reset()
+
+    def reset(self) -> None:
+        self._side = 0
+        self._run = 0
+        self._run_reference = math.nan
+        self._run_std = math.inf
+
+    def test(self, block_mass: float, reference_kg: float, block_std_kg: float) -> bool:
+        """True when ``block_mass`` completes a run of outliers against ``reference_kg``.
+
+        Within a run, the reference and σ are those from before its first outlier: the outliers
+        themselves have already moved the running estimate and widened the spread.
+        """
+        if self._run:
+            reference_kg, block_std_kg = self._run_reference, self._run_std
+        if not (math.isfinite(reference_kg) and math.isfinite(block_std_kg)):
+            self.reset()
+            return False
+        deviation = block_mass - reference_kg
+        if abs(deviation) <= max(self.min_change_kg, self.sigmas * block_std_kg):
+            self.reset()
+            return False
+        side = 1 if deviation > 0 else -1
+        if side != self._side:
+            self._run, self._run_reference, self._run_std = 0, reference_kg, block_std_kg
+        self._run += 1
+        self._side = side
+        if self._run >= self.blocks_in_a_row:
+            self.reference_kg = self._run_reference
+            self.reset()
+            return True
+        return False
+
+
 class RecursiveMassLeastSquares:
     """Exponentially weighted recursive least squares for a scalar mass over samples τ_o,k ≈ m·y_k.
 
@@ -145,7 +199,8 @@ class RecursiveMassLeastSquares:
         """RMS of ‖y‖ over the weighted samples: how well the data pins the mass down, N·m/kg."""
         return math.sqrt(self._syy / self._samples) if self._samples > 0 else 0.0
 
-    def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
+    def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> float | None:
+        """Add one sample; returns the mass of the block this sample completed, if it completed one."""
         lam = self.forget
         yy = float(regressor @ regressor)
         y_tau = float(regressor @ tau_o)
@@ -155,21 +210,27 @@ class RecursiveMassLeastSquares:
         self._block_yy += yy
         self._block_y_tau += y_tau
         self.count += 1
-        if self.count % self.block_samples == 0 and self._block_yy > 0:
-            lam_b = self.block_forget
-            block_mass = self._block_y_tau / self._block_yy
-            self._bw = lam_b * self._bw + self._block_yy
-            self._bw2 = lam_b * lam_b * self._bw2 + self._block_yy**2
-            self._bwm = lam_b * self._bwm + self._block_yy * block_mass
-            self._bwm2 = lam_b * self._bwm2 + self._block_yy * block_mass**2
-            self._blocks += 1
-            self._block_yy = self._block_y_tau = 0.0
+        if self.count % self.block_samples != 0 or self._block_yy <= 0:
+            return None
+        lam_b = self.block_forget
+        block_mass = self._block_y_tau / self._block_yy
+        self._bw = lam_b * self._bw + self._block_yy
+        self._bw2 = lam_b * lam_b * self._bw2 + self._block_yy**2
+        self._bwm = lam_b * self._bwm + self._block_yy * block_mass
+        self._bwm2 = lam_b * self._bwm2 + self._block_yy * block_mass**2
+        self._blocks += 1
+        self._block_yy = self._block_y_tau = 0.0
+        return block_mass
 
     @property
-    def std_kg(self) -> float:
+    def block_std_kg(self) -> float:
+        """Spread of the block masses in memory (one block's σ, not the estimate's), kg; inf with < 3 blocks."""
         if self._blocks < 3 or self._bw <= 0:
             return math.inf
         mean = self._bwm / self._bw
-        spread = max(self._bwm2 / self._bw - mean**2, 0.0)
-        effective_blocks = self._bw**2 / self._bw2
-        return math.sqrt(spread / max(effective_blocks - 1.0, 1.0))
+        return math.sqrt(max(self._bwm2 / self._bw - mean**2, 0.0))
+
+    @property
+    def std_kg(self) -> float:
+        effective_blocks = self._bw**2 / self._bw2 if self._bw2 > 0 else 0.0
+        return self.block_std_kg / math.sqrt(max(effective_blocks - 1.0, 1.0))

@@ -70,7 +70,9 @@ class EstimatorService:
                 mass_pub.put(encode(MassEstimate(
                     stamp=message.stamp, seq=message.seq, mass_kg=tick.mass_kg,
                     std_kg=tick.std_kg if np.isfinite(tick.std_kg) else None, reason=tick.reason,
-                    method=self.config.estimator.method,
+                    method=self.config.estimator.method, payload_changes=tick.payload_changes,
+                    change_from_kg=None if tick.last_change_kg is None else tick.last_change_kg[0],
+                    change_to_kg=None if tick.last_change_kg is None else tick.last_change_kg[1],
                 )))
         finally:
             self.log.info("stopping: %d resets, %d rejected, %d dropped", self.resets, self.rejects.total,

@@ -9,6 +9,9 @@ States:
 * ``moving``: the arm moves; ``mass_kg`` is the last settled value if there is one (``from_settled``).
 * ``invalid``: nothing usable: no estimate yet, a stale estimator, or a pose where the weight
   cannot be felt (``ill_conditioned``).
+
+A grasp or release the estimator detects becomes one :class:`PayloadEvent` (see :meth:`take_events`)
+and forgets the settled value: it was the mass of what the gripper no longer holds.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 
 from deploy.config import ReporterConfig
 from shared.schemas.estimate import MassEstimate
+from shared.schemas.event import PayloadEvent
 from shared.schemas.report import MassReport, ReportState
 
 STD_FLOOR_KG = 0.001
@@ -39,10 +43,17 @@ class Reporter:
         self._latest_wall: float | None = None
         self._state: ReportState = "invalid"
         self._settled: _Settled | None = None
+        self._changes_seen: int | None = None
+        self._events: list[PayloadEvent] = []
+
+    def take_events(self) -> list[PayloadEvent]:
+        events, self._events = self._events, []
+        return events
 
     def update(self, estimate: MassEstimate, wall_time: float) -> None:
         if self._latest is not None and estimate.stamp < self._latest.stamp:
             self._window.clear()  # the gateway restarted: its clock began again
+        self._track_changes(estimate)
         self._latest, self._latest_wall = estimate, wall_time
         reason = estimate.reason
         if reason == "moving":
@@ -55,6 +66,23 @@ class Reporter:
             self._state = "moving" if reason == "speed_gate" else "invalid"
         else:
             self._state = "estimating"
+
+    def _track_changes(self, estimate: MassEstimate) -> None:
+        seen = self._changes_seen
+        self._changes_seen = estimate.payload_changes
+        if seen is None or estimate.payload_changes <= seen:
+            return  # the first estimate, or a restarted estimator counting again from 0
+        before, after = estimate.change_from_kg, estimate.change_to_kg
+        if before is None or after is None:
+            return
+        # "Nothing" on one side is judged against the size of the step: the half-second estimate that
+        # detects it is good to a few grams, not to the 10 g of the settled no_object test.
+        empty = max(self.config.no_object_kg, 0.2 * max(abs(before), abs(after)))
+        kind = "release" if abs(after) <= empty else ("grasp" if abs(before) <= empty else "change")
+        self._events.append(PayloadEvent(robot=self.robot, stamp=estimate.stamp, kind=kind,
+                                         mass_before_kg=before, mass_after_kg=after))
+        self._settled = None
+        self._window.clear()
 
     def _still(self, estimate: MassEstimate) -> ReportState:
         assert estimate.mass_kg is not None

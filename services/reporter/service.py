@@ -36,6 +36,7 @@ class ReporterService:
     def run(self, stop: StopFlag) -> int:
         keys = self.keys
         publisher = self.session.declare_publisher(keys.mass)
+        events = self.session.declare_publisher(keys.event)
         subscriber = self.session.declare_subscriber(keys.estimate_mass, self.inbox.callback(keys.estimate_mass))
         queryable = self.session.declare_queryable(keys.mass, zenoh.handlers.FifoChannel(64))
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
@@ -51,6 +52,9 @@ class ReporterService:
                         self.reporter.update(decode(item[1], MassEstimate), now)
                     except DecodeError as e:
                         self.rejects.reject(item[0], e)
+                for event in self.reporter.take_events():
+                    events.put(encode(event))
+                    self.log.info("%s: %.3f kg -> %.3f kg", event.kind, event.mass_before_kg, event.mass_after_kg)
                 report = self.reporter.report(now)
                 if now >= next_publish or report.state != last_state:
                     publisher.put(encode(report))
@@ -62,6 +66,7 @@ class ReporterService:
             token.undeclare()
             queryable.undeclare()
             subscriber.undeclare()
+            events.undeclare()
             publisher.undeclare()
         return EXIT_OK
 

@@ -34,4 +34,7 @@ class MassEstimate(WireMessage):
         min_length=1, max_length=32,
         description="still | moving (valid); settling | uncertain | ill_conditioned | speed_gate | theta_threshold.",
     )
-    method: str = Field(min_length=1, max_length=16, description="Estimation method (lsq, smo, paper).")
+    method: str = Field(min_length=1, max_length=16, description="Estimation method (lsq, smo, paper, momentum).")
+    payload_changes: int = Field(default=0, ge=0, description="Grasps and releases detected since it started.")
+    change_from_kg: float | None = Field(default=None, ge=-100, le=100, description="Mass before the latest one, kg.")
+    change_to_kg: float | None = Field(default=None, ge=-100, le=100, description="Mass after the latest one, kg.")
