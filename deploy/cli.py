@@ -364,6 +364,8 @@ def _human_summary(summary: dict[str, object]) -> str:
         f"  settled (±2%)   {fmt(summary['settle_time_s'], ' s after rest', 2)}",
         f"  overshoot       {fmt(summary['overshoot_pct'], '%', 1)}",
     ]
+    if summary.get("object") is not None:
+        lines.append(f"  object          {summary['object']} (p = {fmt(summary.get('object_probability'), '', 2)})")
     return "\n".join(lines)
 
 

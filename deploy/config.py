@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from gateway.dynamixel.hardware import DynamixelConfig
 from gateway.sim.plant import PlantConfig
 from services.estimator.core import EstimatorConfig
+from services.reporter.catalog import DEFAULT_CATALOG, CatalogObject
 from shared.profiles import DEFAULT_ROBOT
 from shared.zenoh_session import DEFAULT_ENDPOINT, ZenohSettings
 
@@ -55,6 +56,13 @@ class ReporterConfig(BaseModel):
     )
     no_object_kg: float = Field(default=0.01, ge=0, le=10, description="Below max(this, 3σ) is no object, kg.")
     publish_rate_hz: float = Field(default=10.0, gt=0, le=1000, description="Rate of the `mass` publication, Hz.")
+    catalog: list[CatalogObject] = Field(
+        default_factory=lambda: list(DEFAULT_CATALOG), description="Known objects the report names."
+    )
+    max_payload_kg: float = Field(default=2.0, gt=0, le=100, description="Heaviest object the arm may carry, kg.")
+    min_match_probability: float = Field(
+        default=0.5, gt=0, lt=1, description="A catalog object is named only above this posterior probability."
+    )
 
 
 class SupervisorConfig(BaseModel):

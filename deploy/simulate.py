@@ -18,6 +18,7 @@ from services.controller.pd_gravity import PDGravityController
 from services.controller.trajectory import QuinticTrajectory
 from services.estimator.core import EstimatorConfig, MassEstimator
 from services.estimator.mass import GraspPoint
+from services.reporter.catalog import DEFAULT_CATALOG, best_match
 from shared.payload import Payload
 from shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
 from shared.robot_model import RobotModel
@@ -27,6 +28,8 @@ STOP_BAND_RAD = 0.005
 over the run's last second) for the rest of the run: about 3 encoder counts, so that the dither of a light
 arm under quantized torque and encoder noise (Katana: ±1-2 counts) counts as rest, as a step response's
 settling band does."""
+MAX_PAYLOAD_KG = 2.0
+"""The catalog's "unknown" hypothesis spreads over 0 to this."""
 SETTLE_BAND = 0.02
 """The estimate has settled once it stays within ±2% of the true mass."""
 
@@ -171,6 +174,10 @@ def run(config: SimulationConfig) -> SimulationResult:
         payload_changes_detected=trace.payload_changes[-1] if trace.payload_changes else 0,
         torque_clamped_ticks=controller.clamp_count,
     )
+    estimate, std = summary["estimated_mass_kg"], summary["std_kg"]
+    if isinstance(estimate, float):
+        match = best_match(estimate, std if isinstance(std, float) else math.inf, DEFAULT_CATALOG, MAX_PAYLOAD_KG)
+        summary.update(object=match.name, object_probability=round(match.probability, 4))
     if config.estimator.method == "paper" and estimator.paper_joint is not None:
         summary["paper_joint"] = robot.joint_names[estimator.paper_joint]
     return SimulationResult(config, profile, trace, summary)

@@ -16,10 +16,12 @@ and forgets the settled value: it was the mass of what the gripper no longer hol
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
 from deploy.config import ReporterConfig
+from services.reporter.catalog import best_match
 from shared.schemas.estimate import MassEstimate
 from shared.schemas.event import PayloadEvent
 from shared.schemas.report import MassReport, ReportState
@@ -113,7 +115,13 @@ class Reporter:
         else:
             mass = latest.mass_kg if latest is not None else None
             std = latest.std_kg if latest is not None else None
+        match = None
+        if mass is not None and state in ("settled", "estimating", "moving", "invalid"):
+            match = best_match(mass, std if std is not None else math.inf, self.config.catalog,
+                               self.config.max_payload_kg, self.config.min_match_probability)
         return MassReport(
+            object=None if match is None else match.name,
+            object_probability=None if match is None else round(match.probability, 4),
             robot=self.robot,
             stamp=latest.stamp if latest is not None else 0.0,
             state=state,
