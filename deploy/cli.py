@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--param-error", type=float, default=0.0, metavar="FRAC",
                      help="scale the estimator's link masses and inertias by 1+FRAC (the paper's ±0.2 study)")
     run.add_argument("--method", choices=METHODS, default="lsq", help="estimation method (default lsq)")
+    run.add_argument("--tare", action="store_true",
+                     help="tare first: the same run with an empty gripper, whose residual is then subtracted")
     out = sim.add_argument_group("output")
     out.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
     out.add_argument("--plot", type=Path, metavar="FILE.png", help="write the paper's figures to a PNG")
@@ -167,6 +169,7 @@ def _simulate(args: argparse.Namespace) -> int:
             seed=args.seed,
             noise_counts=args.noise_counts,
             param_error=args.param_error,
+            tare=args.tare,
             estimator={"method": args.method},
         )
         prepare(config)

@@ -18,6 +18,7 @@ from services.controller.pd_gravity import PDGravityController
 from services.controller.trajectory import QuinticTrajectory
 from services.estimator.core import EstimatorConfig, MassEstimator
 from services.estimator.mass import GraspPoint
+from services.estimator.tare import TareCorrection, TareData
 from services.reporter.catalog import DEFAULT_CATALOG, best_match
 from shared.payload import Payload
 from shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
@@ -61,6 +62,9 @@ class SimulationConfig(BaseModel):
     payload_changes: list[tuple[float, float]] = Field(
         default_factory=list, description="(time s, new mass kg) grasps and releases during the run (0 releases)."
     )
+    tare: bool = Field(
+        default=False, description="Tare first: the same run with an empty gripper, whose residual is then subtracted."
+    )
     plant: PlantConfig = Field(default_factory=PlantConfig, description="Plant sampling and sensors.")
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator settings.")
 
@@ -97,6 +101,7 @@ class SimulationResult:
     profile: RobotProfile
     trace: Trace
     summary: dict[str, object]
+    tare: TareData | None = None
 
 
 def prepare(config: SimulationConfig) -> tuple[RobotProfile, RobotModel]:
@@ -113,6 +118,19 @@ def prepare(config: SimulationConfig) -> tuple[RobotProfile, RobotModel]:
 
 
 def run(config: SimulationConfig) -> SimulationResult:
+    """The experiment; with ``config.tare``, after a tare pass over the same poses with nothing held."""
+    if not config.tare:
+        return _run(config, tare=None, record_tare=False)
+    empty = config.model_copy(update={"mass_kg": 0.0, "payload_changes": [], "tare": False})
+    tare = _run(empty, tare=None, record_tare=True).tare
+    result = _run(config, tare=tare, record_tare=False)
+    assert tare is not None
+    result.summary.update(tare_samples=tare.samples, tare_rms_residual_nm=round(tare.rms_residual_nm, 5),
+                          tare_rms_after_nm=round(tare.rms_after_nm, 6))
+    return result
+
+
+def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> SimulationResult:
     profile, robot = prepare(config)
     offset = profile.grasp_offset if config.com_offset is None else config.com_offset
     payload = Payload(mass_kg=config.mass_kg, frame=profile.grasp_frame, com_offset=offset)
@@ -132,8 +150,11 @@ def run(config: SimulationConfig) -> SimulationResult:
     home = np.array(profile.home_pose, dtype=float)
     grasp = GraspPoint(profile.grasp_frame, np.array(profile.grasp_offset, dtype=float))
     estimator = MassEstimator(
-        nominal, profile.smo_lambda, profile.smo_alpha, grasp, config.estimator, plant.dt, goal
+        nominal, profile.smo_lambda, profile.smo_alpha, grasp, config.estimator, plant.dt, goal,
+        tare=None if tare is None else TareCorrection(nominal, tare),
     )
+    if record_tare:
+        estimator.start_tare()
     controller = PDGravityController(nominal, np.array(profile.kp), np.array(profile.kd), grasp)
     trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s)
 
@@ -180,7 +201,8 @@ def run(config: SimulationConfig) -> SimulationResult:
         summary.update(object=match.name, object_probability=round(match.probability, 4))
     if config.estimator.method == "paper" and estimator.paper_joint is not None:
         summary["paper_joint"] = robot.joint_names[estimator.paper_joint]
-    return SimulationResult(config, profile, trace, summary)
+    recorded = estimator.finish_tare(profile.name) if record_tare else None
+    return SimulationResult(config, profile, trace, summary, recorded)
 
 
 def summarize(trace: Trace, true_mass: float) -> dict[str, object]:

@@ -399,3 +399,22 @@ def test_payload_change_detector_needs_two_outlier_blocks_on_one_side():
     assert not detector.test(0.50, 0.25, 0.005)
     assert detector.test(0.50, 0.30, 0.10)
     assert not detector.test(0.30, 0.25, math.inf)  # no σ yet: no test
+
+
+def test_tare_fit_reproduces_a_parameter_error_at_the_visited_poses(justina):
+    from services.estimator.tare import TareCorrection, TareData, TareRecorder
+
+    profile, robot = justina
+    truth = robot.with_parameter_error(0.15)
+    poses = [np.array(profile.grasp_pose), np.array(profile.grasp_pose) + 0.1, np.zeros(7) + 0.3]
+    recorder = TareRecorder(robot)
+    for q in poses:
+        # Empty and still: the controller's u holds the true arm, τ_o = G_model − u.
+        recorder.add(q, robot.gravity_torque(q) - truth.gravity_torque(q))
+    data = recorder.fit("justina")
+    correction = TareCorrection(robot, TareData.model_validate_json(data.model_dump_json()))
+    for q in poses:
+        np.testing.assert_allclose(correction(q), robot.gravity_torque(q) - truth.gravity_torque(q), atol=1e-6)
+    assert data.rms_after_nm < 1e-6 < data.rms_residual_nm
+    with pytest.raises(ValueError, match="no still, empty-gripper samples"):
+        TareRecorder(robot).fit("justina")

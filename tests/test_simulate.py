@@ -157,3 +157,11 @@ def test_grasp_and_release_are_detected_and_the_estimate_restarts():
 @pytest.mark.parametrize("case", ["justina_default", "katana_0.1", "katana_0.2"])
 def test_no_false_grasp_or_release_without_a_change(summaries, case):
     assert summaries[case]["payload_changes_detected"] == 0
+
+
+@pytest.mark.parametrize("param_error", [-0.2, 0.2])
+def test_tare_removes_the_parameter_error_bias(param_error):
+    s = _summary({"param_error": param_error, "tare": True, "duration_s": 12.0})
+    assert abs(s["error_pct"]) < 2.0  # against ±32% without the tare (bench/accuracy.py)
+    # What is left is the residual's noise, not the model error.
+    assert s["tare_rms_after_nm"] < 0.35 * s["tare_rms_residual_nm"]

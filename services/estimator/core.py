@@ -54,6 +54,7 @@ from services.estimator.mass import (
 )
 from services.estimator.momentum import GeneralizedMomentumObserver
 from services.estimator.smo import SMOConfig, SuperTwistingObserver
+from services.estimator.tare import TareCorrection, TareData, TareRecorder
 from shared.payload import Payload
 from shared.robot_model import RobotModel
 
@@ -170,6 +171,7 @@ class MassEstimator:
         config: estimator settings.
         sample_period_s: the gateway's sample period, s.
         reference_pose: pose at which the paper's joint is chosen (the grasp pose), rad.
+        tare: the empty arm's residual to subtract (lsq, momentum), from :meth:`finish_tare` or a file.
     """
 
     def __init__(
@@ -181,8 +183,11 @@ class MassEstimator:
         config: EstimatorConfig,
         sample_period_s: float,
         reference_pose: np.ndarray,
+        tare: TareCorrection | None = None,
     ) -> None:
         self.robot = robot
+        self.tare = tare
+        self.tare_recorder: TareRecorder | None = None
         self.grasp = grasp
         self.config = config
         self.h = sample_period_s
@@ -295,6 +300,25 @@ class MassEstimator:
         fit = least_squares_mass(tau_o, regressor)
         return tau_o, fit.mass_kg, fit.std_kg, self._motion_reason()
 
+    def start_tare(self) -> None:
+        """Record the empty arm's residual while it is still (lsq, momentum), with no tare applied."""
+        self.tare = None
+        self.tare_recorder = TareRecorder(self.robot)
+
+    def finish_tare(self, robot_name: str) -> TareData:
+        """Fit the recorded residual, apply it from now on, and return it (to store)."""
+        if self.tare_recorder is None:
+            raise ValueError("no tare is being recorded")
+        recorder, self.tare_recorder = self.tare_recorder, None
+        data = recorder.fit(robot_name)
+        self.tare = TareCorrection(self.robot, data)
+        self.rls.reset()
+        return data
+
+    def _record_tare(self, q: np.ndarray, tau_o: np.ndarray) -> None:
+        if self.tare_recorder is not None and self._still:
+            self.tare_recorder.add(q, tau_o)
+
     def _momentum_terms(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Unfiltered (residual part, regressor part) (2n,) each, and the momenta go alongside."""
         robot, unit = self.robot, self.unit_payload_robot
@@ -307,6 +331,8 @@ class MassEstimator:
             unit_static = unit_gravity - unit_coriolis.T @ v
         else:
             static, unit_static = gravity - tau, unit_gravity
+        if self.tare is not None:
+            static = static - self.tare(q)
         mass_matrix = robot.mass_matrix(q)
         momenta = np.concatenate([mass_matrix @ v, (unit.mass_matrix(q) - mass_matrix) @ v])
         return np.concatenate([static, unit_static]), momenta
@@ -324,6 +350,7 @@ class MassEstimator:
         regressor = -(filtered[n : 2 * n] + momenta_rate[n:])
         if self.velocity_filter.count < self.velocity_filter.weights.size:
             return tau_o, None, math.inf, "settling"
+        self._record_tare(q_centre, tau_o)
         self._least_squares_step(tau_o, regressor)
         if self.rls.mean_regressor_norm < self.min_regressor:
             return tau_o, None, math.inf, "ill_conditioned"
@@ -345,7 +372,10 @@ class MassEstimator:
             self._unit_known_prev, self._unit_p_prev = unit_known, unit_p
             self._momentum_ready = True
             return np.zeros(self.robot.n), None, math.inf, "settling"
-        r = self.momentum_observer.update(q_centre, v, tau_centre)
+        # A tare shifts u by the empty arm's residual: r then leaves it out.
+        correction = self.tare(q_centre) if self.tare is not None else 0.0
+        r = self.momentum_observer.update(q_centre, v, tau_centre + correction)
+        self._record_tare(q_centre, r)
         # The regressor through the observer's own discretization: per kilogram, the payload obeys
         # ṗ₁ = C₁ᵀq̇ − G₁ − y, and y_f = K_O·s_y follows y as r follows τ_ext (momentum.py).
         h, gain = self.h, self.momentum_observer.gain
