@@ -94,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
                        ("watch", "print the running stack's mass reports as they come, until Ctrl-C")):
         client = commands.add_parser(name, help=text, description=text)
         _client_options(client)
+    tare = commands.add_parser(
+        "tare", help="weigh the empty gripper: record the arm's residual and subtract it from now on",
+        description="Queries armscale/<robot>/tare: the estimator records the empty arm while it is still, fits "
+        "what its model gets wrong, stores it (loaded again at restart) and applies it, like a kitchen scale's tare.",
+    )
+    tare.add_argument("--duration", type=float, default=2.0, help="still time to record, s (default 2)")
+    _client_options(tare)
     goal = commands.add_parser("goal", help="move the arm of the running stack to a pose",
                                description="Put a goal: the controller moves there on a quintic trajectory.")
     goal.add_argument("q", type=float, nargs="+", metavar="Q", help="goal joint positions, rad")
@@ -313,6 +320,11 @@ def _client_command(args: argparse.Namespace) -> int:
                 sys.stdout.write(json.dumps(client.query_mass().model_dump()) + "\n")
             elif args.command == "goal":
                 client.put_goal(args.q)
+            elif args.command == "tare":
+                result = client.tare(args.duration)
+                sys.stdout.write(json.dumps(result.model_dump()) + "\n")
+                if not result.ok:
+                    raise UsageError(f"tare refused: {result.error}")
             elif args.command == "payload":
                 client.put_payload(args.mass, args.com_offset)
             else:

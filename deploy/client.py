@@ -15,6 +15,7 @@ from shared.keys import Keys
 from shared.schemas.codec import DecodeError, decode, encode
 from shared.schemas.report import MassReport
 from shared.schemas.requests import Goal, SimPayload
+from shared.schemas.tare import TareRequest, TareResult
 
 SERVICES = ("gateway", "estimator", "controller", "reporter")
 
@@ -55,6 +56,17 @@ class StackClient:
             except DecodeError as e:
                 raise StackUnavailableError(f"the reporter answered with an invalid report: {e}") from e
         raise StackUnavailableError(f"no answer on {self.keys.mass} within {timeout_s:.1f} s (is the reporter up?)")
+
+    def tare(self, duration_s: float) -> TareResult:
+        """Ask the estimator to tare; blocks for the recording, ``duration_s`` of still samples."""
+        payload = encode(TareRequest(duration_s=duration_s))
+        for reply in self.session.get(self.keys.tare, payload=payload, timeout=duration_s + 10.0):
+            if reply.ok is not None:
+                try:
+                    return decode(bytes(reply.ok.payload.to_bytes()), TareResult)
+                except DecodeError as e:
+                    raise StackUnavailableError(f"the estimator answered with an invalid tare result: {e}") from e
+        raise StackUnavailableError(f"no answer on {self.keys.tare} (is the estimator up, and the arm sampled?)")
 
     def put_goal(self, q: list[float]) -> None:
         self.session.put(self.keys.goal, encode(Goal(q=q)))

@@ -39,6 +39,17 @@ class GatewayConfig(BaseModel):
     plant: PlantConfig = Field(default_factory=PlantConfig, description="Sampling, encoder and torque register.")
 
 
+class EstimatorServiceConfig(BaseModel):
+    model_config = _STRICT
+    tare_file: Path = Field(
+        default=Path("~/.armscale/tare/{robot}.json"),
+        description="Where the tare is stored, and loaded from at start ({robot} is replaced).",
+    )
+
+    def tare_path(self, robot: str) -> Path:
+        return Path(str(self.tare_file).replace("{robot}", robot)).expanduser()
+
+
 class ControllerServiceConfig(BaseModel):
     model_config = _STRICT
     mean_speed: float = Field(default=0.5, gt=0, le=10, description="Quintic mean speed of the largest move, rad/s.")
@@ -88,6 +99,9 @@ class DeploymentConfig(BaseModel):
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="How every service joins Zenoh.")
     gateway: GatewayConfig = Field(default_factory=GatewayConfig, description="The gateway (sim or dynamixel).")
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator service.")
+    estimator_service: EstimatorServiceConfig = Field(
+        default_factory=EstimatorServiceConfig, description="Estimator process settings (the tare file)."
+    )
     controller: ControllerServiceConfig = Field(default_factory=ControllerServiceConfig, description="Controller.")
     reporter: ReporterConfig = Field(default_factory=ReporterConfig, description="Reporter service.")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig, description="armscale up.")

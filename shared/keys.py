@@ -50,6 +50,10 @@ class Keys:
         return self.key("event")
 
     @property
+    def tare(self) -> str:
+        return self.key("tare")
+
+    @property
     def goal(self) -> str:
         return self.key("goal")
 

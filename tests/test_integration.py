@@ -94,6 +94,32 @@ def test_two_machines_by_config_alone():
         assert report["mass_kg"] == pytest.approx(0.25, rel=0.02)
 
 
+def test_tare_over_zenoh_is_stored_and_loaded_again(tmp_path):
+    port = free_port()
+    config = stack_config(port)
+    config.estimator_service.tare_file = tmp_path / "{robot}-tare.json"
+    lines: list[str] = []
+    with Supervisor(config, log_sink=lines.append) as supervisor, plain_session(port) as session:
+        client = StackClient(session, "justina")
+        client.wait_for(SERVICES, timeout_s=30)
+        session.put("armscale/justina/goal", msgpack.packb({"q": GRASP_POSE}))
+        _wait_report(session, lambda r: r["state"] == "no_object", timeout_s=40)
+        result = client.tare(1.0)
+        assert result.ok and result.samples > 100 and result.rms_after_nm < result.rms_residual_nm
+        stored = tmp_path / "justina-tare.json"
+        assert result.path == str(stored) and stored.is_file()
+        pid = supervisor.pids()["estimator"]
+        killed = query_report(session)
+        os.kill(pid, signal.SIGKILL)
+        # The restarted estimator loads the stored tare (its log says so) and weighs the empty arm again.
+        _wait_report(session, lambda r: r["state"] == "no_object" and r["stamp"] > killed["stamp"] + 1.0,
+                     timeout_s=20)
+        assert supervisor.pids()["estimator"] != pid
+        assert any("[estimator]" in line and "tare loaded from" in line for line in lines)
+        session.put("armscale/justina/sim/payload", msgpack.packb({"mass_kg": 0.25}))
+        _wait_report(session, lambda r: r["state"] == "settled" and abs(r["mass_kg"] - 0.25) < 0.005, timeout_s=40)
+
+
 def test_grasp_then_release_through_sim_payload():
     port = free_port()
     with Supervisor(stack_config(port)), plain_session(port) as session:

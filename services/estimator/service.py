@@ -10,14 +10,17 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import zenoh
 
 from gateway.sim.plant import JointSample
 from services.estimator.core import EstimatorTick, MassEstimator
 from services.estimator.mass import GraspPoint
+from services.estimator.tare import TareCorrection, TareData
 from shared.keys import Keys
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from shared.schemas.estimate import MassEstimate, StateEstimate
 from shared.schemas.joint_state import JointState
+from shared.schemas.tare import TareRequest, TareResult
 from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
 
 SERVICE = "estimator"
@@ -44,6 +47,10 @@ class EstimatorService:
         self.rejects = RejectCounter(log)
         self._last_seq: int | None = None
         self.resets = 0
+        self.tare_path = config.estimator_service.tare_path(config.robot)
+        self._tare_query: zenoh.Query | None = None
+        self._tare_samples_left = 0
+        self._load_tare()
 
     def run(self, stop: StopFlag) -> int:
         keys = self.keys
@@ -51,9 +58,11 @@ class EstimatorService:
         mass_pub = self.session.declare_publisher(keys.estimate_mass)
         subscriber = self.session.declare_subscriber(keys.joint_state, self.inbox.callback(keys.joint_state))
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
+        tare_queries = self.session.declare_queryable(keys.tare, zenoh.handlers.FifoChannel(4))
         self.log.info("method %s on %s", self.config.estimator.method, self.config.robot)
         try:
             while not stop.stopped:
+                self._poll_tare(tare_queries)
                 item = self.inbox.get(timeout_s=0.1)
                 if item is None:
                     continue
@@ -63,6 +72,7 @@ class EstimatorService:
                     self.rejects.reject(item[0], e)
                     continue
                 tick = self._step(message)
+                self._advance_tare()
                 state_pub.put(encode(StateEstimate(
                     stamp=message.stamp, seq=message.seq, q=tick.q_ekf.tolist(), v=tick.v_ekf.tolist(),
                     payload_mass_kg=tick.confident_mass_kg,
@@ -77,11 +87,74 @@ class EstimatorService:
         finally:
             self.log.info("stopping: %d resets, %d rejected, %d dropped", self.resets, self.rejects.total,
                           self.inbox.overflows)
+            if self._tare_query is not None:
+                self._reply_tare(TareResult(robot=self.config.robot, ok=False, error="the estimator is stopping"))
+            tare_queries.undeclare()
             token.undeclare()
             subscriber.undeclare()
             mass_pub.undeclare()
             state_pub.undeclare()
         return EXIT_OK
+
+    def _load_tare(self) -> None:
+        if not self.tare_path.is_file():
+            return
+        try:
+            self.estimator.tare = TareCorrection(self.robot, TareData.load(self.tare_path))
+        except (OSError, ValueError) as e:
+            self.log.warning("ignoring the tare in %s: %s (take a new one: armscale tare)", self.tare_path, e)
+            return
+        self.log.info("tare loaded from %s", self.tare_path)
+
+    def _poll_tare(self, queryable: zenoh.Queryable) -> None:
+        query = queryable.try_recv()
+        if query is None:
+            return
+        if self._tare_query is not None:
+            query.reply(self.keys.tare, encode(TareResult(robot=self.config.robot, ok=False,
+                                                          error="a tare is already being taken")))
+            query.drop()
+            return
+        try:
+            payload = query.payload
+            request = decode(bytes(payload.to_bytes()), TareRequest) if payload is not None else TareRequest()
+        except DecodeError as e:
+            query.reply(self.keys.tare, encode(TareResult(robot=self.config.robot, ok=False, error=str(e))))
+            query.drop()
+            return
+        if self.config.estimator.method not in ("lsq", "momentum"):
+            query.reply(self.keys.tare, encode(TareResult(
+                robot=self.config.robot, ok=False, error=f"method {self.config.estimator.method} has no tare")))
+            query.drop()
+            return
+        self.estimator.start_tare()
+        self._tare_query = query
+        self._tare_samples_left = round(request.duration_s * self.config.gateway.plant.sample_rate_hz)
+        self.log.info("taring for %.1f s: keep the gripper empty and the arm still", request.duration_s)
+
+    def _advance_tare(self) -> None:
+        if self._tare_query is None:
+            return
+        self._tare_samples_left -= 1
+        if self._tare_samples_left > 0:
+            return
+        try:
+            data = self.estimator.finish_tare(self.config.robot)
+            data.save(self.tare_path)
+        except (ValueError, OSError) as e:
+            self._reply_tare(TareResult(robot=self.config.robot, ok=False, error=str(e)))
+            return
+        self.log.info("tare taken: %d samples, residual %.4f -> %.4f N·m rms, stored in %s", data.samples,
+                      data.rms_residual_nm, data.rms_after_nm, self.tare_path)
+        self._reply_tare(TareResult(robot=self.config.robot, ok=True, samples=data.samples,
+                                    rms_residual_nm=data.rms_residual_nm, rms_after_nm=data.rms_after_nm,
+                                    path=str(self.tare_path)))
+
+    def _reply_tare(self, result: TareResult) -> None:
+        assert self._tare_query is not None
+        self._tare_query.reply(self.keys.tare, encode(result))
+        self._tare_query.drop()
+        self._tare_query = None
 
     def _step(self, message: JointState) -> EstimatorTick:
         sample = JointSample(
