@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--param-error", type=float, default=0.0, metavar="FRAC",
                      help="scale the estimator's link masses and inertias by 1+FRAC (the paper's ±0.2 study)")
     run.add_argument("--method", choices=METHODS, default="lsq", help="estimation method (default lsq)")
+    run.add_argument("--grasp-at", type=float, metavar="S", help="start empty; the object appears at S seconds")
+    run.add_argument("--release-at", type=float, metavar="S", help="the object vanishes at S seconds")
     run.add_argument("--tare", action="store_true",
                      help="tare first: the same run with an empty gripper, whose residual is then subtracted")
     out = sim.add_argument_group("output")
@@ -169,7 +171,7 @@ def _simulate(args: argparse.Namespace) -> int:
             urdf=args.urdf,
             base_frame=args.base,
             tip_frame=args.tip,
-            mass_kg=args.mass,
+            mass_kg=0.0 if args.grasp_at is not None else args.mass,
             com_offset=tuple(args.com_offset) if args.com_offset else None,
             goal=args.goal,
             duration_s=args.duration,
@@ -177,6 +179,7 @@ def _simulate(args: argparse.Namespace) -> int:
             noise_counts=args.noise_counts,
             param_error=args.param_error,
             tare=args.tare,
+            payload_changes=_payload_changes(args),
             estimator={"method": args.method},
         )
         prepare(config)
@@ -347,6 +350,20 @@ def _client_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _payload_changes(args: argparse.Namespace) -> list[tuple[float, float]]:
+    changes = []
+    if args.grasp_at is not None:
+        changes.append((args.grasp_at, args.mass))
+    if args.release_at is not None:
+        if args.grasp_at is not None and args.release_at <= args.grasp_at:
+            raise UsageError(f"--release-at {args.release_at} must come after --grasp-at {args.grasp_at}")
+        changes.append((args.release_at, 0.0))
+    for time_s, _ in changes:
+        if not 0.0 < time_s < args.duration:
+            raise UsageError(f"grasp and release times must be within the run (0, {args.duration}) s, got {time_s}")
+    return changes
+
+
 _OPTION_OF_FIELD = {
     "mass_kg": "--mass", "com_offset": "--com-offset", "goal": "--goal", "duration_s": "--duration",
     "seed": "--seed", "noise_counts": "--noise-counts", "param_error": "--param-error", "robot": "--robot",
@@ -379,8 +396,12 @@ def _human_summary(summary: dict[str, object]) -> str:
         f"  settled (±2%)   {fmt(summary['settle_time_s'], ' s after rest', 2)}",
         f"  overshoot       {fmt(summary['overshoot_pct'], '%', 1)}",
     ]
-    if summary.get("object") is not None:
-        lines.append(f"  object          {summary['object']} (p = {fmt(summary.get('object_probability'), '', 2)})")
+    if summary.get("catalog_match") is not None:
+        probability = fmt(summary.get("catalog_probability"), "", 2)
+        lines.append(f"  catalog match   {summary['catalog_match']} (p = {probability})")
+    for event in summary.get("events") or []:
+        lines.append(f"  {event['kind']:<8} at {event['time_s']:.2f} s: {event['mass_before_kg']:.3f} -> "
+                     f"{event['mass_after_kg']:.3f} kg")
     return "\n".join(lines)
 
 

@@ -13,24 +13,24 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from deploy.config import ReporterConfig
 from gateway.sim.plant import PlantConfig, SimulatedArm
 from services.controller.pd_gravity import PDGravityController
 from services.controller.trajectory import QuinticTrajectory
-from services.estimator.core import EstimatorConfig, MassEstimator
+from services.estimator.core import EstimatorConfig, EstimatorTick, MassEstimator
 from services.estimator.mass import GraspPoint
 from services.estimator.tare import TareCorrection, TareData
-from services.reporter.catalog import DEFAULT_CATALOG, best_match
+from services.reporter.reporter import Reporter
 from shared.payload import Payload
 from shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
 from shared.robot_model import RobotModel
+from shared.schemas.estimate import MassEstimate
 
 STOP_BAND_RAD = 0.005
 """rad: the arm is at rest once every true joint position stays within this of its final value (the mean
 over the run's last second) for the rest of the run: about 3 encoder counts, so that the dither of a light
 arm under quantized torque and encoder noise (Katana: ±1-2 counts) counts as rest, as a step response's
 settling band does."""
-MAX_PAYLOAD_KG = 2.0
-"""The catalog's "unknown" hypothesis spreads over 0 to this."""
 SETTLE_BAND = 0.02
 """The estimate has settled once it stays within ±2% of the true mass."""
 
@@ -160,6 +160,9 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
 
     sample = plant.reset(home)
     tick = estimator.reset(sample)
+    # The reporter runs too, on the per-sample estimates, as in the distributed system.
+    reporter = Reporter(profile.name, ReporterConfig())
+    events: list[dict[str, object]] = []
     trace = Trace()
     steps = round(config.duration_s / plant.dt)
     changes = sorted(config.payload_changes)
@@ -184,6 +187,14 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
         trace.std.append(tick.std_kg)
         trace.reason.append(tick.reason)
         trace.payload_changes.append(tick.payload_changes)
+        reporter.update(_wire_estimate(tick, sample.seq, config.estimator.method), wall_time=sample.stamp_s)
+        events += [{"time_s": round(e.stamp, 3), "kind": e.kind, "mass_before_kg": round(e.mass_before_kg, 5),
+                    "mass_after_kg": round(e.mass_after_kg, 5)} for e in reporter.take_events()]
+    report = reporter.report(trace.t[-1] if trace.t else 0.0)
+    counts = np.array(trace.payload_changes)
+    detected = [float(trace.t[i + 1]) for i in np.nonzero(np.diff(counts))[0]] if counts.size else []
+    for event, detected_s in zip(events, detected, strict=False):
+        event["detected_s"] = round(detected_s, 3)
     final_mass = sorted(config.payload_changes)[-1][1] if config.payload_changes else config.mass_kg
     summary = summarize(trace, final_mass)
     summary.update(
@@ -193,16 +204,44 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
         seed=config.seed,
         trajectory_duration_s=round(trajectory.duration, 4),
         payload_changes_detected=trace.payload_changes[-1] if trace.payload_changes else 0,
+        events=events,
+        report_state=report.state,
+        catalog_match=report.catalog_match,
+        catalog_probability=report.catalog_probability,
+        during_motion_error_pct=_during_motion_error_pct(trace, config),
         torque_clamped_ticks=controller.clamp_count,
     )
-    estimate, std = summary["estimated_mass_kg"], summary["std_kg"]
-    if isinstance(estimate, float):
-        match = best_match(estimate, std if isinstance(std, float) else math.inf, DEFAULT_CATALOG, MAX_PAYLOAD_KG)
-        summary.update(object=match.name, object_probability=round(match.probability, 4))
     if config.estimator.method == "paper" and estimator.paper_joint is not None:
         summary["paper_joint"] = robot.joint_names[estimator.paper_joint]
     recorded = estimator.finish_tare(profile.name) if record_tare else None
     return SimulationResult(config, profile, trace, summary, recorded)
+
+
+def _wire_estimate(tick: EstimatorTick, seq: int, method: str) -> MassEstimate:
+    change = tick.last_change_kg
+    return MassEstimate(
+        stamp=tick.stamp_s, seq=seq, mass_kg=tick.mass_kg, std_kg=tick.std_kg if math.isfinite(tick.std_kg) else None,
+        reason=tick.reason, method=method, payload_changes=tick.payload_changes,
+        change_from_kg=None if change is None else change[0], change_to_kg=None if change is None else change[1],
+    )
+
+
+MOVING_SPEED = 0.1
+"""rad/s: ‖q̇‖ above which a sample counts as "during motion" for during_motion_error_pct."""
+
+
+def _during_motion_error_pct(trace: Trace, config: SimulationConfig) -> float | None:
+    """Median |error| of the published estimates while ‖q̇_true‖ > MOVING_SPEED, against the mass held then."""
+    t = np.array(trace.t)
+    mass = np.array(trace.mass)
+    held = np.full(t.size, config.mass_kg)
+    for time_s, kg in sorted(config.payload_changes):
+        held[t >= time_s] = kg
+    moving = np.linalg.norm(np.array(trace.v_true), axis=1) > MOVING_SPEED
+    usable = moving & np.isfinite(mass) & (held > 0)
+    if not usable.any():
+        return None
+    return _round(float(np.median(np.abs(mass[usable] - held[usable]) / held[usable])) * 100.0)
 
 
 def summarize(trace: Trace, true_mass: float) -> dict[str, object]:

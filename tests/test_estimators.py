@@ -396,8 +396,10 @@ def test_payload_change_detector_needs_two_outlier_blocks_on_one_side():
     assert detector.test(0.20, 0.25, 0.005)  # second low one in a row
     assert detector.reference_kg == 0.25
     # Within a run the reference and σ from before it hold, however the running values drift.
-    assert not detector.test(0.50, 0.25, 0.005)
-    assert detector.test(0.50, 0.30, 0.10)
+    assert not detector.test(0.29, 0.25, 0.005)
+    assert detector.test(0.29, 0.27, 0.05)
+    # A step twice past the threshold (a whole object) needs one block only.
+    assert detector.test(0.50, 0.25, 0.005)
     assert not detector.test(0.30, 0.25, math.inf)  # no σ yet: no test
 
 

@@ -34,7 +34,7 @@ def test_settles_after_a_stable_window_and_keeps_the_value_through_motion():
     k = _feed(reporter, k, 10, 0.31, "moving")
     moving = reporter.report(k * H)
     assert moving.state == "moving" and moving.mass_kg == 0.25 and moving.from_settled
-    assert moving.object == "juice box 250 ml"
+    assert moving.catalog_match == "juice box 250 ml"
 
 
 def test_an_unstable_estimate_does_not_settle():
@@ -64,10 +64,12 @@ def test_a_detected_grasp_becomes_one_event_and_drops_the_settled_value():
     reporter = Reporter("justina", ReporterConfig())
     k = _feed(reporter, 0, 200, 0.003, "still")
     assert reporter.take_events() == []
+    k = _feed(reporter, k, 20, None, "settling", payload_changes=1)  # detected; the new mass not known yet
+    assert reporter.take_events() == []
+    assert reporter.report(k * H).settled_stamp is None  # the empty gripper's value is gone at once
     k = _feed(reporter, k, 20, 0.349, "still", payload_changes=1, change_from_kg=0.003, change_to_kg=0.349)
     events = reporter.take_events()
     assert [(e.kind, e.mass_before_kg, e.mass_after_kg) for e in events] == [("grasp", 0.003, 0.349)]
-    assert reporter.report(k * H).settled_stamp is None  # the empty gripper's value is gone
     _feed(reporter, k, 20, 0.0, "still", payload_changes=2, change_from_kg=0.349, change_to_kg=0.002)
     assert [e.kind for e in reporter.take_events()] == ["release"]
 

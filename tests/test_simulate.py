@@ -165,3 +165,15 @@ def test_tare_removes_the_parameter_error_bias(param_error):
     assert abs(s["error_pct"]) < 2.0  # against ±32% without the tare (bench/accuracy.py)
     # What is left is the residual's noise, not the model error.
     assert s["tare_rms_after_nm"] < 0.35 * s["tare_rms_residual_nm"]
+
+
+def test_a_release_mid_run_is_detected_within_half_a_second_and_reports_no_object():
+    s = _summary({"payload_changes": [(10.0, 0.0)], "duration_s": 14.0})
+    assert [e["kind"] for e in s["events"]] == ["release"]
+    assert 10.0 < s["events"][0]["detected_s"] <= 10.5
+    assert s["report_state"] == "no_object"
+
+
+def test_during_motion_error_is_small():
+    s = _summary({"duration_s": 8.0})
+    assert s["during_motion_error_pct"] is not None and s["during_motion_error_pct"] <= 5.0

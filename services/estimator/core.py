@@ -144,7 +144,8 @@ class EstimatorTick:
             (0 before any), kg: what the EKF's model and the controller's gravity compensation
             assume the arm carries.
         payload_changes: grasps and releases detected since the start (lsq, momentum).
-        last_change_kg: (mass before, mass after) the latest one, kg; None before any.
+        last_change_kg: (mass before, mass after) the latest one, kg; None before any, and for the
+            0.25 s after a detection, until a whole block of new data gives the mass after.
     """
 
     stamp_s: float
@@ -212,6 +213,7 @@ class MassEstimator:
         self.change_detector = PayloadChangeDetector(config.change_min_kg, config.change_sigmas)
         self.payload_changes = 0
         self.last_change_kg: tuple[float, float] | None = None
+        self._change_from: float | None = None
         self.residual_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 4 * n, order=2)
         self.unit_payload_robot = robot.with_payload(Payload(mass_kg=1.0, frame=grasp.frame, com_offset=grasp.offset))
         self._momenta_prev = np.zeros(2 * n)
@@ -400,10 +402,16 @@ class MassEstimator:
         block_mass = self.rls.update(tau_o, regressor)
         if block_mass is None:
             return
+        if self._change_from is not None:
+            # The first whole block after the step says what the gripper holds now.
+            self.last_change_kg = (self._change_from, block_mass)
+            self._change_from = None
+            return
         if self.change_detector.test(block_mass, reference, block_std):
             # Start again from the data after the step rather than wait for the old mass to wash out.
             self.payload_changes += 1
-            self.last_change_kg = (float(self.change_detector.reference_kg), float(block_mass))
+            self.last_change_kg = None
+            self._change_from = float(self.change_detector.reference_kg)
             self.rls.reset()
             self._fault_mass = max(block_mass, 0.0)
 

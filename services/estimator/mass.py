@@ -111,9 +111,10 @@ class PayloadChangeDetector:
     sigmas·σ_b), σ_b the blocks' own spread before the change: for Gaussian block means this is the
     generalized likelihood ratio test of "the mass stepped" against "it did not", at a threshold of
     ``sigmas`` standard deviations. Two outliers in a row on the same side declare a change, which
-    keeps a single disturbed block (a bump, a dither burst) from resetting the estimate.
-    Declared about 0.5 s after the step; a CUSUM would be a little faster on small steps, but needs
-    the step size in advance, which a grasp does not tell.
+    keeps a single disturbed block (a bump, a dither burst) from resetting the estimate; a single
+    block at least twice past the threshold is a large step, declared at once (a whole object
+    grasped or released: about 0.4 s after it, against 0.65 s for two blocks). A CUSUM would be a
+    little faster on small steps, but needs the step size in advance, which a grasp does not tell.
     """
 
     def __init__(self, min_change_kg: float, sigmas: float, blocks_in_a_row: int = 2) -> None:
@@ -145,6 +146,11 @@ class PayloadChangeDetector:
         if abs(deviation) <= max(self.min_change_kg, self.sigmas * block_std_kg):
             self.reset()
             return False
+        threshold = max(self.min_change_kg, self.sigmas * block_std_kg)
+        if not self._run and abs(deviation) > 2.0 * threshold:
+            self.reference_kg = reference_kg
+            self.reset()
+            return True
         side = 1 if deviation > 0 else -1
         if side != self._side:
             self._run, self._run_reference, self._run_std = 0, reference_kg, block_std_kg

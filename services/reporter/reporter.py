@@ -46,6 +46,7 @@ class Reporter:
         self._state: ReportState = "invalid"
         self._settled: _Settled | None = None
         self._changes_seen: int | None = None
+        self._event_pending = False
         self._events: list[PayloadEvent] = []
 
     def take_events(self) -> list[PayloadEvent]:
@@ -72,19 +73,21 @@ class Reporter:
     def _track_changes(self, estimate: MassEstimate) -> None:
         seen = self._changes_seen
         self._changes_seen = estimate.payload_changes
-        if seen is None or estimate.payload_changes <= seen:
-            return  # the first estimate, or a restarted estimator counting again from 0
+        if seen is not None and estimate.payload_changes > seen:
+            # Detected: what the gripper held is gone now; the event follows once the new mass is known.
+            self._settled = None
+            self._window.clear()
+            self._event_pending = True
         before, after = estimate.change_from_kg, estimate.change_to_kg
-        if before is None or after is None:
+        if not self._event_pending or before is None or after is None:
             return
-        # "Nothing" on one side is judged against the size of the step: the half-second estimate that
-        # detects it is good to a few grams, not to the 10 g of the settled no_object test.
+        self._event_pending = False
+        # "Nothing" on one side is judged against the size of the step: the quarter-second estimate
+        # after it is good to a few grams, not to the 10 g of the settled no_object test.
         empty = max(self.config.no_object_kg, 0.2 * max(abs(before), abs(after)))
         kind = "release" if abs(after) <= empty else ("grasp" if abs(before) <= empty else "change")
         self._events.append(PayloadEvent(robot=self.robot, stamp=estimate.stamp, kind=kind,
                                          mass_before_kg=before, mass_after_kg=after))
-        self._settled = None
-        self._window.clear()
 
     def _still(self, estimate: MassEstimate) -> ReportState:
         assert estimate.mass_kg is not None
@@ -120,8 +123,8 @@ class Reporter:
             match = best_match(mass, std if std is not None else math.inf, self.config.catalog,
                                self.config.max_payload_kg, self.config.min_match_probability)
         return MassReport(
-            object=None if match is None else match.name,
-            object_probability=None if match is None else round(match.probability, 4),
+            catalog_match=None if match is None else match.name,
+            catalog_probability=None if match is None else round(match.probability, 4),
             robot=self.robot,
             stamp=latest.stamp if latest is not None else 0.0,
             state=state,

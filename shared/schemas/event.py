@@ -19,4 +19,4 @@ class PayloadEvent(WireMessage):
         description="grasp: from no object to one; release: to no object; change: from one mass to another."
     )
     mass_before_kg: float = Field(ge=-100, le=100, description="Estimated mass before the change, kg.")
-    mass_after_kg: float = Field(ge=-100, le=100, description="First estimate after it (0.5 s of data), kg.")
+    mass_after_kg: float = Field(ge=-100, le=100, description="First estimate after it (0.25 s of data), kg.")

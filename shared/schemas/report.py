@@ -27,10 +27,10 @@ class MassReport(WireMessage):
     from_settled: bool = Field(description="True when mass_kg is the last settled value, kept through motion.")
     settled_stamp: float | None = Field(ge=0, description="stamp at which that value settled, s; null if never.")
     estimate_reason: str = Field(max_length=32, description="reason of the newest estimate/mass behind it.")
-    object: str | None = Field(
+    catalog_match: str | None = Field(
         default=None, max_length=64,
         description="The catalog object mass_kg most probably is, or 'unknown'; null without a mass.",
     )
-    object_probability: float | None = Field(
-        default=None, ge=0, le=1, description="Posterior probability of `object` (of 'unknown' for unknown)."
+    catalog_probability: float | None = Field(
+        default=None, ge=0, le=1, description="Posterior probability of catalog_match ('unknown' included)."
     )
