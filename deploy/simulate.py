@@ -209,6 +209,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
         catalog_match=report.catalog_match,
         catalog_probability=report.catalog_probability,
         during_motion_error_pct=_during_motion_error_pct(trace, config),
+        **_com_summary(tick, np.array(offset, dtype=float)),
         torque_clamped_ticks=controller.clamp_count,
     )
     if config.estimator.method == "paper" and estimator.paper_joint is not None:
@@ -224,6 +225,16 @@ def _wire_estimate(tick: EstimatorTick, seq: int, method: str) -> MassEstimate:
         reason=tick.reason, method=method, payload_changes=tick.payload_changes,
         change_from_kg=None if change is None else change[0], change_to_kg=None if change is None else change[1],
     )
+
+
+def _com_summary(tick: EstimatorTick, true_offset: np.ndarray) -> dict[str, object]:
+    if tick.com_offset_m is None or tick.com_std_m is None or not np.all(np.isfinite(tick.com_offset_m)):
+        return {}
+    return {
+        "com_offset_m": [round(float(c), 5) for c in tick.com_offset_m],
+        "com_std_m": [round(float(c), 5) if math.isfinite(c) else None for c in tick.com_std_m],
+        "com_error_m": round(float(np.linalg.norm(tick.com_offset_m - true_offset)), 5),
+    }
 
 
 MOVING_SPEED = 0.1

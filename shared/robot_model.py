@@ -213,6 +213,19 @@ class RobotModel:
         """
         return self.point_jacobian(q, frame, offset).T @ self.gravity
 
+    def gravity_wrench_regressor(self, q: np.ndarray, frame: str) -> np.ndarray:
+        """Y (n, 4) with Y·(m, m·c) the joint torques of a mass m whose CoM is c (m) in ``frame``.
+
+        The weight m·g at p = o + R·c exerts J_oᵀ(m·g) + J_ωᵀ((R·m·c) × g): linear in (m, m·c), so the
+        CoM can be fitted along with the mass. Y·(1, c) is :meth:`payload_gravity_regressor` at c.
+        """
+        frame_id = self.frame_id(frame)
+        jacobian = pin.computeFrameJacobian(
+            self.model, self.data, self.configuration(q), frame_id, pin.LOCAL_WORLD_ALIGNED
+        )
+        rotation = self.data.oMf[frame_id].rotation
+        return np.column_stack([jacobian[:3].T @ self.gravity, -jacobian[3:].T @ pin.skew(self.gravity) @ rotation])
+
     def joint_axes(self, q: np.ndarray) -> list[JointAxis]:
         """Each chain joint's origin and rotation axis in the world frame, in chain order.
 

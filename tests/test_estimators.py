@@ -20,6 +20,7 @@ from services.estimator.mass import (
     wrist_pitch_geometry,
 )
 from services.estimator.smo import SMOConfig, SuperTwistingObserver
+from shared.payload import Payload
 from shared.profiles import load_profile, load_robot
 
 RATE_HZ = 250.0
@@ -420,3 +421,30 @@ def test_tare_fit_reproduces_a_parameter_error_at_the_visited_poses(justina):
     assert data.rms_after_nm < 1e-6 < data.rms_residual_nm
     with pytest.raises(ValueError, match="no still, empty-gripper samples"):
         TareRecorder(robot).fit("justina")
+
+
+def test_gravity_wrench_regressor_is_linear_in_mass_and_first_moment(justina):
+    profile, robot = justina
+    q = np.array(profile.grasp_pose)
+    com = np.array([0.1, -0.02, 0.03])
+    Y = robot.gravity_wrench_regressor(q, profile.grasp_frame)
+    payload = Payload(mass_kg=0.4, frame=profile.grasp_frame, com_offset=tuple(com))
+    loaded = robot.with_payload(payload).gravity_torque(q) - robot.gravity_torque(q)
+    np.testing.assert_allclose(-Y @ np.concatenate([[0.4], 0.4 * com]), loaded, atol=1e-12)
+
+
+def test_payload_least_squares_recovers_mass_and_com_from_several_poses(justina):
+    from services.estimator.mass import RecursivePayloadLeastSquares
+
+    profile, robot = justina
+    rng = np.random.default_rng(2)
+    truth = np.array([0.3, 0.3 * 0.1, 0.3 * 0.01, 0.3 * -0.02])
+    rls = RecursivePayloadLeastSquares(H, memory_s=1e6, prior_com=np.array(profile.grasp_offset))
+    for k in range(3000):
+        q = np.array(profile.grasp_pose) + 0.4 * np.sin(0.002 * k * np.arange(1, 8))
+        Y = robot.gravity_wrench_regressor(q, profile.grasp_frame)
+        rls.update(Y @ truth + rng.normal(scale=0.002, size=7), Y)
+    com, std = rls.com()
+    assert rls.mass_kg == pytest.approx(0.3, rel=1e-3)
+    np.testing.assert_allclose(com, truth[1:] / truth[0], atol=2e-3)
+    assert np.all(std < 0.01)

@@ -47,6 +47,7 @@ from services.estimator.mass import (
     GraspPoint,
     PayloadChangeDetector,
     RecursiveMassLeastSquares,
+    RecursivePayloadLeastSquares,
     least_squares_mass,
     paper_mass,
     select_paper_joint,
@@ -104,6 +105,10 @@ class EstimatorConfig(BaseModel):
     momentum_gain: float = Field(
         default=10.0, gt=0, lt=250, description="momentum: observer gain K_O, 1/s (K_O·h must stay below 1)."
     )
+    estimate_com: bool = Field(
+        default=False,
+        description="lsq: fit the payload's CoM with its mass, θ = (m, m·c), rather than assume the grasp point.",
+    )
     lsq_cutoff_hz: float = Field(default=2.0, gt=0, le=100, description="lsq: Butterworth cutoff on the residual, Hz.")
     lsq_memory_s: float = Field(default=2.0, gt=0, le=3600, description="lsq: forgetting time constant of the RLS, s.")
     lsq_min_samples: int = Field(default=25, ge=1, le=100_000, description="lsq: samples before a first estimate.")
@@ -146,6 +151,8 @@ class EstimatorTick:
         payload_changes: grasps and releases detected since the start (lsq, momentum).
         last_change_kg: (mass before, mass after) the latest one, kg; None before any, and for the
             0.25 s after a detection, until a whole block of new data gives the mass after.
+        com_offset_m, com_std_m: the fitted CoM in the grasp frame and its σ (3,) m, with
+            ``estimate_com``; None otherwise.
     """
 
     stamp_s: float
@@ -160,6 +167,8 @@ class EstimatorTick:
     confident_mass_kg: float = 0.0
     payload_changes: int = 0
     last_change_kg: tuple[float, float] | None = None
+    com_offset_m: np.ndarray | None = None
+    com_std_m: np.ndarray | None = None
 
 
 class MassEstimator:
@@ -209,12 +218,16 @@ class MassEstimator:
         self.velocity_filter = WindowedSlope(window, sample_period_s, n)
         self.velocity = np.zeros(n)
         self._window_centre: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=window // 2 + 1)
-        self.rls = RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s)
+        self.rls: RecursiveMassLeastSquares | RecursivePayloadLeastSquares = (
+            RecursivePayloadLeastSquares(sample_period_s, config.lsq_memory_s, grasp.offset)
+            if config.estimate_com and config.method == "lsq"
+            else RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s)
+        )
         self.change_detector = PayloadChangeDetector(config.change_min_kg, config.change_sigmas)
         self.payload_changes = 0
         self.last_change_kg: tuple[float, float] | None = None
         self._change_from: float | None = None
-        self.residual_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 4 * n, order=2)
+        self.residual_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 8 * n, order=2)
         self.unit_payload_robot = robot.with_payload(Payload(mass_kg=1.0, frame=grasp.frame, com_offset=grasp.offset))
         self._momenta_prev = np.zeros(2 * n)
         self.momentum_observer = GeneralizedMomentumObserver(robot, config.momentum_gain, sample_period_s)
@@ -240,8 +253,7 @@ class MassEstimator:
         self._window_centre.clear()
         self.rls.reset()
         # Start the filter in the steady state of an arm at rest held by its own gravity torque.
-        residual, _ = self._momentum_terms(sample.q, np.zeros(n), self.robot.gravity_torque(sample.q))
-        self.residual_filter.reset(np.concatenate([residual, np.zeros(2 * n)]))
+        self.residual_filter.reset(self._momentum_terms(sample.q, np.zeros(n), self.robot.gravity_torque(sample.q)))
         self._momenta_prev = np.zeros(2 * n)
         self._momentum_ready = False
         self._fault_torque = np.zeros(n)
@@ -277,6 +289,7 @@ class MassEstimator:
         return EstimatorTick(
             sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), self.smo.q_hat.copy(), self.smo.v_hat.copy(),
             tau_o, mass, std, reason, self._fault_mass, self.payload_changes, self.last_change_kg,
+            *self._com(),
         )
 
     def _paper(self, q: np.ndarray) -> Estimate:
@@ -321,44 +334,55 @@ class MassEstimator:
         if self.tare_recorder is not None and self._still:
             self.tare_recorder.add(q, tau_o)
 
-    def _momentum_terms(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Unfiltered (residual part, regressor part) (2n,) each, and the momenta go alongside."""
+    def _momentum_terms(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """The unfiltered channels (8n,): residual, the payload's Coriolis C₁ᵀq̇, its gravity regressor
+        Y (4n, for (m, m·c)), and the two momenta M·q̇ and M₁·q̇."""
         robot, unit = self.robot, self.unit_payload_robot
         gravity = robot.gravity_torque(q)
-        unit_gravity = unit.gravity_torque(q) - gravity
         if np.any(v):
             coriolis = robot.coriolis_matrix(q, v)
-            unit_coriolis = unit.coriolis_matrix(q, v) - coriolis
             static = gravity + robot.damping * v - coriolis.T @ v - tau
-            unit_static = unit_gravity - unit_coriolis.T @ v
+            unit_coriolis = (unit.coriolis_matrix(q, v) - coriolis).T @ v
         else:
-            static, unit_static = gravity - tau, unit_gravity
+            static, unit_coriolis = gravity - tau, np.zeros(robot.n)
         if self.tare is not None:
             static = static - self.tare(q)
+        wrench = robot.gravity_wrench_regressor(q, self.grasp.frame)
         mass_matrix = robot.mass_matrix(q)
         momenta = np.concatenate([mass_matrix @ v, (unit.mass_matrix(q) - mass_matrix) @ v])
-        return np.concatenate([static, unit_static]), momenta
+        return np.concatenate([static, unit_coriolis, wrench.T.ravel(), momenta])
 
     def _momentum_least_squares(self, q: np.ndarray, tau: np.ndarray) -> Estimate:
         n = self.robot.n
         # The window's slope is the velocity at its centre: pair it with that sample's q and τ.
         self._window_centre.append((q, tau))
         q_centre, tau_centre = self._window_centre[0]
-        static, momenta = self._momentum_terms(q_centre, self.velocity, tau_centre)
-        filtered = self.residual_filter(np.concatenate([static, momenta]))
-        momenta_rate = (filtered[2 * n :] - self._momenta_prev) / self.h
-        self._momenta_prev = filtered[2 * n :]
+        filtered = self.residual_filter(self._momentum_terms(q_centre, self.velocity, tau_centre))
+        momenta = filtered[6 * n :]
+        momenta_rate = (momenta - self._momenta_prev) / self.h
+        self._momenta_prev = momenta
         tau_o = filtered[:n] + momenta_rate[:n]
-        regressor = -(filtered[n : 2 * n] + momenta_rate[n:])
+        # The payload's inertia per kilogram, at the assumed grasp point: C₁ᵀq̇ − d/dt(M₁q̇).
+        inertial = filtered[n : 2 * n] - momenta_rate[n:]
+        wrench = filtered[2 * n : 6 * n].reshape(4, n).T
         if self.velocity_filter.count < self.velocity_filter.weights.size:
             return tau_o, None, math.inf, "settling"
         self._record_tare(q_centre, tau_o)
+        if isinstance(self.rls, RecursivePayloadLeastSquares):
+            regressor = np.column_stack([inertial + wrench[:, 0], wrench[:, 1:]])
+        else:
+            regressor = inertial + wrench @ np.concatenate([[1.0], self.grasp.offset])
         self._least_squares_step(tau_o, regressor)
         if self.rls.mean_regressor_norm < self.min_regressor:
             return tau_o, None, math.inf, "ill_conditioned"
         if self.rls.count < self.config.lsq_min_samples:
             return tau_o, None, math.inf, "settling"
         return tau_o, self.rls.mass_kg, self.rls.std_kg, self._motion_reason()
+
+    def _com(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if not isinstance(self.rls, RecursivePayloadLeastSquares) or self.rls.count == 0:
+            return None, None
+        return self.rls.com()
 
     def _momentum_observer_least_squares(self, q: np.ndarray, tau: np.ndarray) -> Estimate:
         # The same window-centre pairing as lsq: the slope is the velocity half a window ago.

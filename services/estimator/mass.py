@@ -240,3 +240,113 @@ class RecursiveMassLeastSquares:
     def std_kg(self) -> float:
         effective_blocks = self._bw**2 / self._bw2 if self._bw2 > 0 else 0.0
         return self.block_std_kg / math.sqrt(max(effective_blocks - 1.0, 1.0))
+
+
+class RecursivePayloadLeastSquares:
+    """Recursive least squares for the payload's mass and CoM, θ = (m, m·c), from τ_o ≈ Φ·θ.
+
+    The same forgetting and batch-means σ as :class:`RecursiveMassLeastSquares`, for four parameters.
+    At one pose, the CoM's component along gravity moves no joint (the weight's line of action does
+    not change), so the fit is regularized towards the assumed grasp point c₀: a weak penalty on
+    m·c − m·c₀, ``prior_weight`` of the data's own scale, which only decides where the data says
+    nothing. Poses the arm passes through on its way pin that direction down too.
+    """
+
+    def __init__(self, sample_period_s: float, memory_s: float, prior_com: np.ndarray,
+                 block_s: float = 0.25, prior_weight: float = 1e-3) -> None:
+        self.forget = math.exp(-sample_period_s / memory_s)
+        self.block_samples = max(1, round(block_s / sample_period_s))
+        self.block_forget = self.forget**self.block_samples
+        self.prior = np.hstack([-np.asarray(prior_com, dtype=float).reshape(3, 1), np.eye(3)])
+        self.prior_weight = prior_weight
+        self.reset()
+
+    def reset(self) -> None:
+        self.count = 0
+        self._A = np.zeros((4, 4))
+        self._b = np.zeros(4)
+        self._samples = 0.0
+        self._block_A = np.zeros((4, 4))
+        self._block_b = np.zeros(4)
+        self._blocks = 0
+        self._bw = 0.0
+        self._bw2 = 0.0
+        self._bwt = np.zeros(4)
+        self._bwtt = np.zeros((4, 4))
+
+    def _solve(self, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+        scale = np.trace(A) / 4.0
+        if scale <= 0:
+            return np.full(4, math.nan)
+        return np.linalg.solve(A + self.prior_weight * scale * self.prior.T @ self.prior, b)
+
+    @property
+    def theta(self) -> np.ndarray:
+        """(m kg, m·c kg·m) (4,)."""
+        return self._solve(self._A, self._b)
+
+    @property
+    def mass_kg(self) -> float:
+        return float(self.theta[0])
+
+    @property
+    def mean_regressor_norm(self) -> float:
+        """RMS of ‖Φ·(1, c₀)‖ over the weighted samples, N·m/kg (as the mass-only fit's)."""
+        nominal = np.concatenate([[1.0], -self.prior[:, 0]])
+        return math.sqrt(float(nominal @ self._A @ nominal) / self._samples) if self._samples > 0 else 0.0
+
+    def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> float | None:
+        """Add one sample (Φ (n, 4)); returns the completed block's mass, if a block completed."""
+        lam = self.forget
+        gram = regressor.T @ regressor
+        moment = regressor.T @ tau_o
+        self._samples = lam * self._samples + 1.0
+        self._A = lam * self._A + gram
+        self._b = lam * self._b + moment
+        self._block_A += gram
+        self._block_b += moment
+        self.count += 1
+        if self.count % self.block_samples != 0:
+            return None
+        weight = float(np.trace(self._block_A))
+        theta = self._solve(self._block_A, self._block_b)
+        self._block_A = np.zeros((4, 4))
+        self._block_b = np.zeros(4)
+        if weight <= 0 or not np.all(np.isfinite(theta)):
+            return None
+        lam_b = self.block_forget
+        self._bw = lam_b * self._bw + weight
+        self._bw2 = lam_b * lam_b * self._bw2 + weight**2
+        self._bwt = lam_b * self._bwt + weight * theta
+        self._bwtt = lam_b * self._bwtt + weight * np.outer(theta, theta)
+        self._blocks += 1
+        return float(theta[0])
+
+    def _block_covariance(self) -> np.ndarray | None:
+        if self._blocks < 3 or self._bw <= 0:
+            return None
+        mean = self._bwt / self._bw
+        return self._bwtt / self._bw - np.outer(mean, mean)
+
+    @property
+    def block_std_kg(self) -> float:
+        cov = self._block_covariance()
+        return math.inf if cov is None else math.sqrt(max(cov[0, 0], 0.0))
+
+    @property
+    def std_kg(self) -> float:
+        effective = self._bw**2 / self._bw2 if self._bw2 > 0 else 0.0
+        return self.block_std_kg / math.sqrt(max(effective - 1.0, 1.0))
+
+    def com(self) -> tuple[np.ndarray, np.ndarray]:
+        """The CoM c (3,) m in the grasp frame, and its σ (3,) m (inf while unknown)."""
+        theta = self.theta
+        com = theta[1:] / theta[0] if theta[0] > 0 else np.full(3, math.nan)
+        cov = self._block_covariance()
+        if cov is None or theta[0] <= 0:
+            return com, np.full(3, math.inf)
+        # c = (m·c)/m to first order: J = [−c/m, I/m].
+        jac = np.hstack([-com.reshape(3, 1), np.eye(3)]) / theta[0]
+        effective = self._bw**2 / self._bw2
+        std = np.sqrt(np.maximum(np.diag(jac @ cov @ jac.T), 0.0) / max(effective - 1.0, 1.0))
+        return com, std
