@@ -177,3 +177,35 @@ def test_a_release_mid_run_is_detected_within_half_a_second_and_reports_no_objec
 def test_during_motion_error_is_small():
     s = _summary({"duration_s": 8.0})
     assert s["during_motion_error_pct"] is not None and s["during_motion_error_pct"] <= 5.0
+
+
+SMALL_ARM = """<?xml version="1.0"?>
+<robot name="small_arm">
+  <link name="base"/>
+  <link name="upper"><inertial><origin xyz="0.15 0 0"/><mass value="1.2"/>
+    <inertia ixx="0.002" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="fore"><inertial><origin xyz="0.12 0 0"/><mass value="0.8"/>
+    <inertia ixx="0.001" iyy="0.005" izz="0.005" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="hand"><inertial><origin xyz="0.04 0 0"/><mass value="0.3"/>
+    <inertia ixx="0.0003" iyy="0.0005" izz="0.0005" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="tool"/>
+  <joint name="shoulder" type="revolute"><parent link="base"/><child link="upper"/>
+    <origin xyz="0 0 0.3"/><axis xyz="0 1 0"/><dynamics damping="0.5"/>
+    <limit effort="60" velocity="3" lower="-2.5" upper="2.5"/></joint>
+  <joint name="elbow" type="revolute"><parent link="upper"/><child link="fore"/>
+    <origin xyz="0.3 0 0"/><axis xyz="0 1 0"/><dynamics damping="0.3"/>
+    <limit effort="40" velocity="3" lower="-2.5" upper="2.5"/></joint>
+  <joint name="wrist" type="revolute"><parent link="fore"/><child link="hand"/>
+    <origin xyz="0.25 0 0"/><axis xyz="0 1 0"/><dynamics damping="0.1"/>
+    <limit effort="20" velocity="3" lower="-2.5" upper="2.5"/></joint>
+  <joint name="tool_joint" type="fixed"><parent link="hand"/><child link="tool"/><origin xyz="0.1 0 0"/></joint>
+</robot>
+"""
+
+
+def test_an_arm_never_seen_with_1_kg_and_no_hand_set_gains(tmp_path):
+    urdf = tmp_path / "small_arm.urdf"
+    urdf.write_text(SMALL_ARM)
+    s = _summary({"urdf": urdf, "base_frame": "base", "tip_frame": "tool", "mass_kg": 1.0, "duration_s": 10.0})
+    assert s["robot"] == "small_arm"
+    assert abs(s["error_pct"]) <= 3.0
