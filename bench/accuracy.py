@@ -5,7 +5,9 @@ seed (methods ``lsq``, ``smo`` and ``paper``), with ``SimulationConfig(robot, ma
 param_error, estimator={"method": m}, seed=s)``. The cases:
 
 * ``justina m=...``: Justina with 0.1, 0.25 and 0.5 kg at the profile's grasp point.
-* ``justina perr=...``: 0.25 kg with the estimator's link masses and inertias off by -20% / +20%.
+* ``justina perr=...``: 0.25 kg with the estimator's link masses and inertias off by -20% / +20%;
+  ``... tare``: the same after a tare pass with the gripper empty (lsq and momentum; the SMO methods
+  have no tare and run without it).
 * ``justina l=...``: 0.25 kg whose true CoM sits l = 0.18, 0.21, 0.24 m from joint 6 (the profile's
   grasp point, which the estimator keeps assuming, is 0.205 m from it along the grasp frame's x:
   com_offset = (0.075 + l - 0.205, 0, 0)). A point-mass estimate that is right about the torque but
@@ -66,6 +68,7 @@ COLUMNS = [
     Column("settle_cell", "settle s"),
     Column("settled_at_s", "in band s", ".2f"),
     Column("overshoot_pct", "over %", ".1f"),
+    Column("during_motion_error_pct", "motion err %", ".2f"),
 ]
 
 
@@ -75,6 +78,10 @@ def cases() -> list[dict[str, Any]]:
     ]
     out += [
         {"case": f"justina perr={e:+g}", "robot": "justina", "mass_kg": 0.25, "param_error": e} for e in (-0.2, 0.2)
+    ]
+    out += [
+        {"case": f"justina perr={e:+g} tare", "robot": "justina", "mass_kg": 0.25, "param_error": e, "tare": True}
+        for e in (-0.2, 0.2)
     ]
     out += [
         {
@@ -92,6 +99,7 @@ def run_one(job: tuple[dict[str, Any], str, int, float]) -> dict[str, Any]:
     config = SimulationConfig(
         robot=case["robot"], mass_kg=case["mass_kg"], com_offset=case.get("com_offset"),
         param_error=case.get("param_error", 0.0), estimator={"method": method}, duration_s=duration, seed=seed,
+        tare=case.get("tare", False) and method in ("lsq", "momentum"),
     )
     result, warnings = run_quietly(config)
     t, mass = np.asarray(result.trace.t), np.asarray(result.trace.mass)
@@ -130,6 +138,7 @@ def aggregate(case: dict[str, Any], method: str, runs: list[dict[str, Any]]) -> 
         "settled_at_s": _mean([r["settled_at_s"] for r in runs]),
         "motion_start_s": runs[0]["motion_start_s"], "motion_duration_s": runs[0].get("trajectory_duration_s"),
         "overshoot_pct": _mean([r["overshoot_pct"] for r in runs]),
+        "during_motion_error_pct": _mean([r.get("during_motion_error_pct") for r in runs]),
         "final_reason": sorted({str(r["final_reason"]) for r in runs}),
         "warnings": sorted({w for r in runs for w in r["warnings"]}),
     }
