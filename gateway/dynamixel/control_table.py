@@ -44,10 +44,39 @@ PRESENT_CURRENT = Register("Present Current", 126, 2, signed=True, writable=Fals
 PRESENT_VELOCITY = Register("Present Velocity", 128, 4, signed=True, writable=False)
 PRESENT_POSITION = Register("Present Position", 132, 4, signed=True, writable=False)
 
+# The rest of the table: registers the gateway never touches, which the emulator must still serve.
+MODEL_INFORMATION = Register("Model Information", 2, 4, writable=False, eeprom=True)
+DRIVE_MODE = Register("Drive Mode", 10, 1, eeprom=True)
+SECONDARY_ID = Register("Secondary ID", 12, 1, eeprom=True)
+PROTOCOL_TYPE = Register("Protocol Type", 13, 1, eeprom=True)
+MOVING_THRESHOLD = Register("Moving Threshold", 24, 4, eeprom=True)
+TEMPERATURE_LIMIT = Register("Temperature Limit", 31, 1, eeprom=True)
+MAX_VOLTAGE_LIMIT = Register("Max Voltage Limit", 32, 2, eeprom=True)
+MIN_VOLTAGE_LIMIT = Register("Min Voltage Limit", 34, 2, eeprom=True)
+PWM_LIMIT = Register("PWM Limit", 36, 2, eeprom=True)
+VELOCITY_LIMIT = Register("Velocity Limit", 44, 4, eeprom=True)
+MAX_POSITION_LIMIT = Register("Max Position Limit", 48, 4, eeprom=True)
+MIN_POSITION_LIMIT = Register("Min Position Limit", 52, 4, eeprom=True)
+STATUS_RETURN_LEVEL = Register("Status Return Level", 68, 1)
+VELOCITY_I_GAIN = Register("Velocity I Gain", 76, 2)
+VELOCITY_P_GAIN = Register("Velocity P Gain", 78, 2)
+POSITION_P_GAIN = Register("Position P Gain", 84, 2)
+GOAL_PWM = Register("Goal PWM", 100, 2, signed=True)
+GOAL_VELOCITY = Register("Goal Velocity", 104, 4, signed=True)
+GOAL_POSITION = Register("Goal Position", 116, 4, signed=True)
+REALTIME_TICK = Register("Realtime Tick", 120, 2, writable=False)
+MOVING = Register("Moving", 122, 1, writable=False)
+PRESENT_PWM = Register("Present PWM", 124, 2, signed=True, writable=False)
+PRESENT_INPUT_VOLTAGE = Register("Present Input Voltage", 144, 2, writable=False)
+PRESENT_TEMPERATURE = Register("Present Temperature", 146, 1, writable=False)
+
 REGISTERS: tuple[Register, ...] = (
-    MODEL_NUMBER, FIRMWARE_VERSION, ID, BAUD_RATE, RETURN_DELAY_TIME, OPERATING_MODE, CURRENT_LIMIT,
-    SHUTDOWN, TORQUE_ENABLE, HARDWARE_ERROR_STATUS, BUS_WATCHDOG, GOAL_CURRENT, PRESENT_CURRENT,
-    PRESENT_VELOCITY, PRESENT_POSITION,
+    MODEL_NUMBER, FIRMWARE_VERSION, ID, BAUD_RATE, RETURN_DELAY_TIME, OPERATING_MODE, CURRENT_LIMIT, SHUTDOWN,
+    TORQUE_ENABLE, HARDWARE_ERROR_STATUS, BUS_WATCHDOG, GOAL_CURRENT, PRESENT_CURRENT, PRESENT_VELOCITY,
+    PRESENT_POSITION, MODEL_INFORMATION, DRIVE_MODE, SECONDARY_ID, PROTOCOL_TYPE, MOVING_THRESHOLD,
+    TEMPERATURE_LIMIT, MAX_VOLTAGE_LIMIT, MIN_VOLTAGE_LIMIT, PWM_LIMIT, VELOCITY_LIMIT, MAX_POSITION_LIMIT,
+    MIN_POSITION_LIMIT, STATUS_RETURN_LEVEL, VELOCITY_I_GAIN, VELOCITY_P_GAIN, POSITION_P_GAIN, GOAL_PWM,
+    GOAL_VELOCITY, GOAL_POSITION, REALTIME_TICK, MOVING, PRESENT_PWM, PRESENT_INPUT_VOLTAGE, PRESENT_TEMPERATURE,
 )
 CONTROL_TABLE_SIZE = 147
 

@@ -100,37 +100,11 @@ DEFAULT_FIRMWARE_VERSION = 48
 DEFAULT_ZERO_COUNTS = 2048
 COUNTS_PER_RAD = ct.POSITION_COUNTS_PER_REV / (2.0 * math.pi)
 
-# The rest of the X-series control table, for the registers armscale itself never touches.
-MODEL_INFORMATION = Register("Model Information", 2, 4, writable=False, eeprom=True)
-DRIVE_MODE = Register("Drive Mode", 10, 1, eeprom=True)
-SECONDARY_ID = Register("Secondary ID", 12, 1, eeprom=True)
-PROTOCOL_TYPE = Register("Protocol Type", 13, 1, eeprom=True)
-MOVING_THRESHOLD = Register("Moving Threshold", 24, 4, eeprom=True)
-TEMPERATURE_LIMIT = Register("Temperature Limit", 31, 1, eeprom=True)
-MAX_VOLTAGE_LIMIT = Register("Max Voltage Limit", 32, 2, eeprom=True)
-MIN_VOLTAGE_LIMIT = Register("Min Voltage Limit", 34, 2, eeprom=True)
-PWM_LIMIT = Register("PWM Limit", 36, 2, eeprom=True)
-VELOCITY_LIMIT = Register("Velocity Limit", 44, 4, eeprom=True)
-MAX_POSITION_LIMIT = Register("Max Position Limit", 48, 4, eeprom=True)
-MIN_POSITION_LIMIT = Register("Min Position Limit", 52, 4, eeprom=True)
-STATUS_RETURN_LEVEL = Register("Status Return Level", 68, 1)
-VELOCITY_I_GAIN = Register("Velocity I Gain", 76, 2)
-VELOCITY_P_GAIN = Register("Velocity P Gain", 78, 2)
-POSITION_P_GAIN = Register("Position P Gain", 84, 2)
-GOAL_PWM = Register("Goal PWM", 100, 2, signed=True)
-GOAL_VELOCITY = Register("Goal Velocity", 104, 4, signed=True)
-GOAL_POSITION = Register("Goal Position", 116, 4, signed=True)
-REALTIME_TICK = Register("Realtime Tick", 120, 2, writable=False)
-MOVING = Register("Moving", 122, 1, writable=False)
-PRESENT_PWM = Register("Present PWM", 124, 2, signed=True, writable=False)
-PRESENT_INPUT_VOLTAGE = Register("Present Input Voltage", 144, 2, writable=False)
-PRESENT_TEMPERATURE = Register("Present Temperature", 146, 1, writable=False)
-
 EEPROM_END = ct.TORQUE_ENABLE.address
 """Addresses below this are EEPROM: writable only with torque off."""
-READ_ONLY = frozenset((*range(0, 7), 69, 70, *range(REALTIME_TICK.address, CONTROL_TABLE_SIZE)))
+READ_ONLY = frozenset((*range(0, 7), 69, 70, *range(ct.REALTIME_TICK.address, CONTROL_TABLE_SIZE)))
 """Model Number/Information, Firmware Version, Registered Instruction, Hardware Error Status, and 120-146."""
-GOAL_REGISTERS = (GOAL_PWM, ct.GOAL_CURRENT, GOAL_VELOCITY, GOAL_POSITION)
+GOAL_REGISTERS = (ct.GOAL_PWM, ct.GOAL_CURRENT, ct.GOAL_VELOCITY, ct.GOAL_POSITION)
 OPERATING_MODES = frozenset((0, 1, 3, 4, 5, 16))
 POSITION_MODES = frozenset((3, 4, 5))
 WATCHDOG_ERROR = 255
@@ -339,30 +313,30 @@ class _Motor:
         self.set(ct.BAUD_RATE, baud_value)
         self.set(ct.RETURN_DELAY_TIME, return_delay)
         self.set(ct.OPERATING_MODE, 3)
-        self.set(SECONDARY_ID, 255)
-        self.set(PROTOCOL_TYPE, 2)
-        self.set(MOVING_THRESHOLD, 10)
-        self.set(TEMPERATURE_LIMIT, 80)
-        self.set(MAX_VOLTAGE_LIMIT, 160)
-        self.set(MIN_VOLTAGE_LIMIT, 95)
-        self.set(PWM_LIMIT, MAX_PWM)
+        self.set(ct.SECONDARY_ID, 255)
+        self.set(ct.PROTOCOL_TYPE, 2)
+        self.set(ct.MOVING_THRESHOLD, 10)
+        self.set(ct.TEMPERATURE_LIMIT, 80)
+        self.set(ct.MAX_VOLTAGE_LIMIT, 160)
+        self.set(ct.MIN_VOLTAGE_LIMIT, 95)
+        self.set(ct.PWM_LIMIT, MAX_PWM)
         self.set(ct.CURRENT_LIMIT, self.model.max_current_units)
-        self.set(VELOCITY_LIMIT, VELOCITY_LIMITS.get(self.model.name, 200))
-        self.set(MAX_POSITION_LIMIT, ct.POSITION_COUNTS_PER_REV - 1)
-        self.set(MIN_POSITION_LIMIT, 0)
+        self.set(ct.VELOCITY_LIMIT, VELOCITY_LIMITS.get(self.model.name, 200))
+        self.set(ct.MAX_POSITION_LIMIT, ct.POSITION_COUNTS_PER_REV - 1)
+        self.set(ct.MIN_POSITION_LIMIT, 0)
         self.set(ct.SHUTDOWN, 0x34)
         self.reset_ram(q)
 
     def reset_ram(self, q: float) -> None:
         """The RAM area (64 and up) at power-on or after REBOOT; the present values stay as measured."""
-        self.table[EEPROM_END : REALTIME_TICK.address] = bytes(REALTIME_TICK.address - EEPROM_END)
-        self.set(STATUS_RETURN_LEVEL, 2)
-        self.set(VELOCITY_I_GAIN, 1920)
-        self.set(VELOCITY_P_GAIN, 100)
-        self.set(POSITION_P_GAIN, 800)
-        self.set(GOAL_POSITION, self.counts(q))
-        self.set(PRESENT_INPUT_VOLTAGE, 120)
-        self.set(PRESENT_TEMPERATURE, 30)
+        self.table[EEPROM_END : ct.REALTIME_TICK.address] = bytes(ct.REALTIME_TICK.address - EEPROM_END)
+        self.set(ct.STATUS_RETURN_LEVEL, 2)
+        self.set(ct.VELOCITY_I_GAIN, 1920)
+        self.set(ct.VELOCITY_P_GAIN, 100)
+        self.set(ct.POSITION_P_GAIN, 800)
+        self.set(ct.GOAL_POSITION, self.counts(q))
+        self.set(ct.PRESENT_INPUT_VOLTAGE, 120)
+        self.set(ct.PRESENT_TEMPERATURE, 30)
         self.last_addressed = time.monotonic()
 
 
@@ -703,7 +677,7 @@ class DynamixelEmulator:
             if motor is None:
                 return []
             motor.last_addressed = now
-            level = motor.get(STATUS_RETURN_LEVEL)
+            level = motor.get(ct.STATUS_RETURN_LEVEL)
             instruction, params = request.instruction, request.params
             if instruction == Instruction.PING:
                 return [self._ping_reply(motor)]
@@ -739,7 +713,7 @@ class DynamixelEmulator:
                 motor = self._motor(motor_id)
                 if motor is not None:
                     motor.last_addressed = now
-                    if motor.get(STATUS_RETURN_LEVEL) >= 1:
+                    if motor.get(ct.STATUS_RETURN_LEVEL) >= 1:
                         replies.append(self._read(motor, address, length))
             return replies
         if instruction == Instruction.SYNC_WRITE:
@@ -796,7 +770,7 @@ class DynamixelEmulator:
         if motor.torque_on and not torque_was_on:
             motor.last_addressed = now
             if motor.get(ct.OPERATING_MODE) in POSITION_MODES:
-                motor.set(GOAL_POSITION, motor.get(ct.PRESENT_POSITION))
+                motor.set(ct.GOAL_POSITION, motor.get(ct.PRESENT_POSITION))
             if self._held:
                 self._held = False
                 log.info("torque on at id %d: the arm is no longer held", motor.id)
@@ -863,17 +837,18 @@ class DynamixelEmulator:
             if mode == ct.OPERATING_MODE_CURRENT:
                 units = 0.0 if stopped else float(motor.get(ct.GOAL_CURRENT))
             elif mode == 16:
-                units = 0.0 if stopped else motor.get(GOAL_PWM) / MAX_PWM * motor.model.max_current_units
+                units = 0.0 if stopped else motor.get(ct.GOAL_PWM) / MAX_PWM * motor.model.max_current_units
             else:
                 if gravity is None:
                     gravity = self.plant.robot.gravity_torque(q)
                 if mode in POSITION_MODES:
-                    target = motor.stop_q if stopped else motor.joint_q(motor.get(GOAL_POSITION))
+                    target = motor.stop_q if stopped else motor.joint_q(motor.get(ct.GOAL_POSITION))
                     joint_tau = self._hold_kp[j] * (target - q[j]) - self._hold_kd[j] * v[j] + gravity[j]
                     if mode == 5:
                         limit = min(limit, abs(motor.get(ct.GOAL_CURRENT)))
                 else:  # velocity
-                    target_v = 0.0 if stopped else motor.direction * motor.get(GOAL_VELOCITY) * ct.VELOCITY_UNIT_RAD_S
+                    goal_velocity = motor.get(ct.GOAL_VELOCITY) * ct.VELOCITY_UNIT_RAD_S
+                    target_v = 0.0 if stopped else motor.direction * goal_velocity
                     joint_tau = self._hold_kd[j] * (target_v - v[j]) + gravity[j]
                 units = motor.direction * joint_tau / k
             units = min(max(units, -limit), limit)
@@ -889,9 +864,9 @@ class DynamixelEmulator:
             motor.set(ct.PRESENT_CURRENT, round(current))
             motor.set(ct.PRESENT_VELOCITY, velocity)
             motor.set(ct.PRESENT_POSITION, motor.counts(float(sample.q[j])))
-            motor.set(PRESENT_PWM, round(current / motor.model.max_current_units * MAX_PWM))
-            motor.set(MOVING, int(abs(velocity) > motor.get(MOVING_THRESHOLD)))
-            motor.set(REALTIME_TICK, ticks)
+            motor.set(ct.PRESENT_PWM, round(current / motor.model.max_current_units * MAX_PWM))
+            motor.set(ct.MOVING, int(abs(velocity) > motor.get(ct.MOVING_THRESHOLD)))
+            motor.set(ct.REALTIME_TICK, ticks)
 
 
 def _check(reg: Register, motor: _Motor, new: _Motor) -> int:
@@ -911,7 +886,7 @@ def _check(reg: Register, motor: _Motor, new: _Motor) -> int:
         if value > 1:
             return StatusError.DATA_RANGE
         return StatusError.RESULT_FAIL if value == 1 and motor.hardware_error else 0
-    if reg is STATUS_RETURN_LEVEL:
+    if reg is ct.STATUS_RETURN_LEVEL:
         return StatusError.DATA_RANGE if value > 2 else 0
     if reg is ct.BUS_WATCHDOG:
         if motor.watchdog_error and value != 0:
@@ -919,16 +894,16 @@ def _check(reg: Register, motor: _Motor, new: _Motor) -> int:
         return StatusError.DATA_RANGE if value > 127 else 0
     if reg is ct.GOAL_CURRENT:
         return StatusError.DATA_LIMIT if abs(value) > new.get(ct.CURRENT_LIMIT) else 0
-    if reg is GOAL_PWM:
-        return StatusError.DATA_LIMIT if abs(value) > new.get(PWM_LIMIT) else 0
-    if reg is GOAL_VELOCITY:
-        return StatusError.DATA_LIMIT if abs(value) > new.get(VELOCITY_LIMIT) else 0
+    if reg is ct.GOAL_PWM:
+        return StatusError.DATA_LIMIT if abs(value) > new.get(ct.PWM_LIMIT) else 0
+    if reg is ct.GOAL_VELOCITY:
+        return StatusError.DATA_LIMIT if abs(value) > new.get(ct.VELOCITY_LIMIT) else 0
     return 0
 
 
 _CHECKED = (
     ct.ID, ct.BAUD_RATE, ct.RETURN_DELAY_TIME, ct.OPERATING_MODE, ct.CURRENT_LIMIT, ct.TORQUE_ENABLE,
-    STATUS_RETURN_LEVEL, ct.BUS_WATCHDOG, GOAL_PWM, ct.GOAL_CURRENT, GOAL_VELOCITY, GOAL_POSITION,
+    ct.STATUS_RETURN_LEVEL, ct.BUS_WATCHDOG, ct.GOAL_PWM, ct.GOAL_CURRENT, ct.GOAL_VELOCITY, ct.GOAL_POSITION,
 )
 """Registers a write is checked against (Goal Position only for the watchdog's refusal)."""
 
