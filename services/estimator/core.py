@@ -59,6 +59,8 @@ from services.estimator.tare import TareCorrection, TareData, TareRecorder
 from shared.payload import Payload
 from shared.robot_model import RobotModel
 
+COM_TRUSTED_STD_M = 0.01
+"""The fitted CoM replaces the assumed grasp point once every component's σ is below this, m."""
 Method = Literal["lsq", "smo", "paper", "momentum"]
 METHODS: tuple[str, ...] = ("lsq", "smo", "paper", "momentum")
 Estimate = tuple[np.ndarray, float | None, float, str]
@@ -218,10 +220,12 @@ class MassEstimator:
         self.velocity_filter = WindowedSlope(window, sample_period_s, n)
         self.velocity = np.zeros(n)
         self._window_centre: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=window // 2 + 1)
-        self.rls: RecursiveMassLeastSquares | RecursivePayloadLeastSquares = (
+        self.rls = RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s)
+        # The CoM from rest samples only (in motion the payload's inertia is modelled at the assumed
+        # grasp point); the mass fit then takes its regressor at the fitted CoM.
+        self.com_rls = (
             RecursivePayloadLeastSquares(sample_period_s, config.lsq_memory_s, grasp.offset)
-            if config.estimate_com and config.method == "lsq"
-            else RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s)
+            if config.estimate_com and config.method == "lsq" else None
         )
         self.change_detector = PayloadChangeDetector(config.change_min_kg, config.change_sigmas)
         self.payload_changes = 0
@@ -368,11 +372,14 @@ class MassEstimator:
         if self.velocity_filter.count < self.velocity_filter.weights.size:
             return tau_o, None, math.inf, "settling"
         self._record_tare(q_centre, tau_o)
-        if isinstance(self.rls, RecursivePayloadLeastSquares):
-            regressor = np.column_stack([inertial + wrench[:, 0], wrench[:, 1:]])
-        else:
-            regressor = inertial + wrench @ np.concatenate([[1.0], self.grasp.offset])
-        self._least_squares_step(tau_o, regressor)
+        com = self.grasp.offset
+        if self.com_rls is not None:
+            if self._still:
+                self.com_rls.update(tau_o, np.column_stack([inertial + wrench[:, 0], wrench[:, 1:]]))
+            fitted, std = self.com_rls.com()
+            if np.all(np.isfinite(std)) and np.all(std < COM_TRUSTED_STD_M):
+                com = fitted
+        self._least_squares_step(tau_o, inertial + wrench @ np.concatenate([[1.0], com]))
         if self.rls.mean_regressor_norm < self.min_regressor:
             return tau_o, None, math.inf, "ill_conditioned"
         if self.rls.count < self.config.lsq_min_samples:
@@ -380,9 +387,9 @@ class MassEstimator:
         return tau_o, self.rls.mass_kg, self.rls.std_kg, self._motion_reason()
 
     def _com(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        if not isinstance(self.rls, RecursivePayloadLeastSquares) or self.rls.count == 0:
+        if self.com_rls is None or self.com_rls.count == 0:
             return None, None
-        return self.rls.com()
+        return self.com_rls.com()
 
     def _momentum_observer_least_squares(self, q: np.ndarray, tau: np.ndarray) -> Estimate:
         # The same window-centre pairing as lsq: the slope is the velocity half a window ago.
@@ -437,6 +444,8 @@ class MassEstimator:
             self.last_change_kg = None
             self._change_from = float(self.change_detector.reference_kg)
             self.rls.reset()
+            if self.com_rls is not None:
+                self.com_rls.reset()
             self._fault_mass = max(block_mass, 0.0)
 
     def _unit_payload_terms(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -253,7 +253,7 @@ class RecursivePayloadLeastSquares:
     """
 
     def __init__(self, sample_period_s: float, memory_s: float, prior_com: np.ndarray,
-                 block_s: float = 0.25, prior_weight: float = 1e-3) -> None:
+                 block_s: float = 0.25, prior_weight: float = 0.03) -> None:
         self.forget = math.exp(-sample_period_s / memory_s)
         self.block_samples = max(1, round(block_s / sample_period_s))
         self.block_forget = self.forget**self.block_samples
