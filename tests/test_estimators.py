@@ -445,6 +445,7 @@ def test_payload_least_squares_recovers_mass_and_com_from_several_poses(justina)
         Y = robot.gravity_wrench_regressor(q, profile.grasp_frame)
         rls.update(Y @ truth + rng.normal(scale=0.002, size=7), Y)
     com, std = rls.com()
-    assert rls.mass_kg == pytest.approx(0.3, rel=1e-3)
+    # The grasp-point prior (worth a quarter block of data) pulls a CoM 2.5 cm from it by a hair.
+    assert rls.mass_kg == pytest.approx(0.3, rel=3e-3)
     np.testing.assert_allclose(com, truth[1:] / truth[0], atol=2e-3)
     assert np.all(std < 0.01)

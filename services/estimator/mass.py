@@ -247,13 +247,12 @@ class RecursivePayloadLeastSquares:
 
     The same forgetting and batch-means σ as :class:`RecursiveMassLeastSquares`, for four parameters.
     At one pose, the CoM's component along gravity moves no joint (the weight's line of action does
-    not change), so the fit is regularized towards the assumed grasp point c₀: a weak penalty on
-    m·c − m·c₀, ``prior_weight`` of the data's own scale, which only decides where the data says
-    nothing. Poses the arm passes through on its way pin that direction down too.
+    not change), so the fit is regularized towards the assumed grasp point c₀: a penalty on
+    m·c − m·c₀ worth ``prior_weight`` blocks of data, which decides where the data says nothing.
     """
 
     def __init__(self, sample_period_s: float, memory_s: float, prior_com: np.ndarray,
-                 block_s: float = 0.25, prior_weight: float = 0.03) -> None:
+                 block_s: float = 0.25, prior_weight: float = 0.25) -> None:
         self.forget = math.exp(-sample_period_s / memory_s)
         self.block_samples = max(1, round(block_s / sample_period_s))
         self.block_forget = self.forget**self.block_samples
@@ -274,16 +273,18 @@ class RecursivePayloadLeastSquares:
         self._bwt = np.zeros(4)
         self._bwtt = np.zeros((4, 4))
 
-    def _solve(self, A: np.ndarray, b: np.ndarray) -> np.ndarray:
-        scale = np.trace(A) / 4.0
-        if scale <= 0:
+    def _solve(self, A: np.ndarray, b: np.ndarray, samples: float) -> np.ndarray:
+        if samples <= 0 or np.trace(A) <= 0:
             return np.full(4, math.nan)
-        return np.linalg.solve(A + self.prior_weight * scale * self.prior.T @ self.prior, b)
+        # The prior is worth ``prior_weight`` blocks of data, whatever the amount of data: it decides
+        # the unobservable direction and fades from the observable ones as data accumulates.
+        per_block = np.trace(A) / 4.0 / samples * self.block_samples
+        return np.linalg.solve(A + self.prior_weight * per_block * self.prior.T @ self.prior, b)
 
     @property
     def theta(self) -> np.ndarray:
         """(m kg, m·c kg·m) (4,)."""
-        return self._solve(self._A, self._b)
+        return self._solve(self._A, self._b, self._samples)
 
     @property
     def mass_kg(self) -> float:
@@ -309,7 +310,7 @@ class RecursivePayloadLeastSquares:
         if self.count % self.block_samples != 0:
             return None
         weight = float(np.trace(self._block_A))
-        theta = self._solve(self._block_A, self._block_b)
+        theta = self._solve(self._block_A, self._block_b, float(self.block_samples))
         self._block_A = np.zeros((4, 4))
         self._block_b = np.zeros(4)
         if weight <= 0 or not np.all(np.isfinite(theta)):
