@@ -290,14 +290,8 @@ class RecursivePayloadLeastSquares:
     def mass_kg(self) -> float:
         return float(self.theta[0])
 
-    @property
-    def mean_regressor_norm(self) -> float:
-        """RMS of ‖Φ·(1, c₀)‖ over the weighted samples, N·m/kg (as the mass-only fit's)."""
-        nominal = np.concatenate([[1.0], -self.prior[:, 0]])
-        return math.sqrt(float(nominal @ self._A @ nominal) / self._samples) if self._samples > 0 else 0.0
-
-    def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> float | None:
-        """Add one sample (Φ (n, 4)); returns the completed block's mass, if a block completed."""
+    def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
+        """Add one sample, τ_o (n,) N·m against Φ (n, 4)."""
         lam = self.forget
         gram = regressor.T @ regressor
         moment = regressor.T @ tau_o
@@ -308,36 +302,25 @@ class RecursivePayloadLeastSquares:
         self._block_b += moment
         self.count += 1
         if self.count % self.block_samples != 0:
-            return None
+            return
         weight = float(np.trace(self._block_A))
         theta = self._solve(self._block_A, self._block_b, float(self.block_samples))
         self._block_A = np.zeros((4, 4))
         self._block_b = np.zeros(4)
         if weight <= 0 or not np.all(np.isfinite(theta)):
-            return None
+            return
         lam_b = self.block_forget
         self._bw = lam_b * self._bw + weight
         self._bw2 = lam_b * lam_b * self._bw2 + weight**2
         self._bwt = lam_b * self._bwt + weight * theta
         self._bwtt = lam_b * self._bwtt + weight * np.outer(theta, theta)
         self._blocks += 1
-        return float(theta[0])
 
     def _block_covariance(self) -> np.ndarray | None:
         if self._blocks < 3 or self._bw <= 0:
             return None
         mean = self._bwt / self._bw
         return self._bwtt / self._bw - np.outer(mean, mean)
-
-    @property
-    def block_std_kg(self) -> float:
-        cov = self._block_covariance()
-        return math.inf if cov is None else math.sqrt(max(cov[0, 0], 0.0))
-
-    @property
-    def std_kg(self) -> float:
-        effective = self._bw**2 / self._bw2 if self._bw2 > 0 else 0.0
-        return self.block_std_kg / math.sqrt(max(effective - 1.0, 1.0))
 
     def com(self) -> tuple[np.ndarray, np.ndarray]:
         """The CoM c (3,) m in the grasp frame, and its σ (3,) m (inf while unknown)."""
