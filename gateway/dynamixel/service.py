@@ -25,13 +25,11 @@ from gateway.dynamixel.hardware import DynamixelArm, HardwareError, Lifecycle
 from gateway.dynamixel.protocol import ProtocolError
 from shared.keys import Keys
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
-from shared.schemas.command import TorqueCommand
+from shared.schemas.command import MAX_COMMAND_AGE_SAMPLES, TorqueCommand
 from shared.schemas.joint_state import JointState
 from shared.service import EXIT_CONFIG, EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
 
 SERVICE = "gateway"
-MAX_COMMAND_AGE_SAMPLES = 25
-"""A command answering a sample older than this (100 ms at 250 Hz) is stale and not applied."""
 ANSWER_WAIT = 0.6
 """Fraction of the period the cycle waits for the command that answers its own sample."""
 RECOVER_PERIOD_S = 0.5

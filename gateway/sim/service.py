@@ -17,14 +17,12 @@ from gateway.sim.plant import JointSample, SimulatedArm
 from shared.keys import Keys
 from shared.payload import Payload
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
-from shared.schemas.command import TorqueCommand
+from shared.schemas.command import MAX_COMMAND_AGE_SAMPLES, TorqueCommand
 from shared.schemas.joint_state import JointState
 from shared.schemas.requests import SimPayload
 from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
 
 SERVICE = "gateway"
-MAX_COMMAND_AGE_SAMPLES = 25
-"""A command answering a sample older than this (100 ms at 250 Hz) is stale and not applied."""
 HOLD_DAMPING = 1.0
 """N·m·s/rad of damping the gateway's own hold adds to gravity compensation."""
 VELOCITY_SMOOTHING = 0.1
