@@ -76,6 +76,22 @@ class ReporterConfig(BaseModel):
     )
 
 
+class HeartbeatConfig(BaseModel):
+    """How often every service says, from its main loop, that it is still working (docs/interfaces.md)."""
+
+    model_config = _STRICT
+    period_s: float = Field(
+        default=0.1, ge=0.01, le=5, description="Heartbeat period, s; every main loop wakes at least this often."
+    )
+    stall_periods: int = Field(
+        default=3, ge=2, le=100, description="A service silent for this many of its periods is stalled."
+    )
+    startup_grace_s: float = Field(
+        default=20.0, gt=0, le=600,
+        description="Time a (re)started service, or one that lost Zenoh, has for its first heartbeat, s.",
+    )
+
+
 class SupervisorConfig(BaseModel):
     model_config = _STRICT
     router_listen: list[str] = Field(
@@ -85,6 +101,12 @@ class SupervisorConfig(BaseModel):
     restart_backoff_s: float = Field(default=0.5, gt=0, le=60, description="First restart delay, s; doubles.")
     restart_backoff_max_s: float = Field(default=8.0, gt=0, le=600, description="Longest restart delay, s.")
     stop_timeout_s: float = Field(default=1.0, gt=0, le=10, description="Wait per service after SIGTERM, s.")
+    storm_restarts: int = Field(
+        default=5, ge=1, le=1000,
+        description="Restarts of one service within storm_window_s beyond which it is a restart storm: each "
+        "further restart waits twice as long as the last (up to restart_backoff_max_s), and it is reported.",
+    )
+    storm_window_s: float = Field(default=60.0, gt=0, le=3600, description="Window of storm_restarts, s.")
     services: list[Literal["gateway", "estimator", "controller", "reporter"]] = Field(
         default_factory=lambda: ["gateway", "estimator", "controller", "reporter"],
         description="Services this machine runs (a two-machine robot splits them).",
@@ -105,6 +127,7 @@ class DeploymentConfig(BaseModel):
     controller: ControllerServiceConfig = Field(default_factory=ControllerServiceConfig, description="Controller.")
     reporter: ReporterConfig = Field(default_factory=ReporterConfig, description="Reporter service.")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig, description="armscale up.")
+    heartbeat: HeartbeatConfig = Field(default_factory=HeartbeatConfig, description="Every service's heartbeat.")
 
 
 class ConfigError(ValueError):

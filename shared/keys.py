@@ -64,3 +64,9 @@ class Keys:
     def alive(self, service: str) -> str:
         """Liveliness token of one service."""
         return self.key(f"alive/{service}")
+
+    def heartbeat(self, service: str) -> str:
+        """Heartbeat of one service; ``heartbeat("*")`` is every service's."""
+        if service != "*" and not _SEGMENT.match(service):
+            raise ValueError(f"service name '{service}' must be 1-64 of [A-Za-z0-9_-] to be a key segment")
+        return self.key(f"heartbeat/{service}")

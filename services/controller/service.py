@@ -2,10 +2,17 @@
 
 Driven by ``estimate/state``: every state estimate gets one ``torque_command`` answering the
 sample it was computed from. Until the first goal it holds the pose it first saw.
+
+When the state stream resumes after a gap (an estimator restart, a gateway restart) or jumps, the
+arm may be far from where the trajectory says it should be by now (the gateway's hold does not
+servo). Rather than let PD close that error at once, the controller plans a new quintic from the
+estimated pose to the same goal, and keeps compensating the payload it last knew until the new
+estimator is confident of one again.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -13,6 +20,7 @@ import numpy as np
 from services.controller.pd_gravity import PDGravityController
 from services.controller.trajectory import QuinticTrajectory
 from services.estimator.mass import GraspPoint
+from shared.heartbeat import HeartbeatPublisher
 from shared.keys import Keys
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from shared.schemas.command import TorqueCommand
@@ -21,6 +29,14 @@ from shared.schemas.requests import Goal
 from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
 
 SERVICE = "controller"
+RESUME_GAP_SAMPLES = 25
+"""Samples missed (100 ms at 250 Hz) after which the state stream counts as resumed, not continued."""
+RESUME_GAP_S = 0.1
+"""Wall-clock silence after which it counts as resumed (lock-step gateways advance slowly without us)."""
+RESUME_JUMP_RAD = 0.05
+"""A joint estimate moving this much in one sample (12 rad/s at 250 Hz) is a jump, not motion."""
+PAYLOAD_HOLD_S = 10.0
+"""After a resume, how long the last confident payload is still compensated while the estimator knows none."""
 
 
 class ControllerService:
@@ -39,6 +55,11 @@ class ControllerService:
         self.rejects = RejectCounter(self.log)
         self.trajectory: QuinticTrajectory | None = None
         self._pending_goal: np.ndarray | None = None
+        self._previous: StateEstimate | None = None
+        self._previous_at = 0.0
+        self._payload_kg = 0.0
+        self._payload_held_until = 0.0
+        self.resumes = 0
 
     def run(self, stop: StopFlag) -> int:
         keys = self.keys
@@ -48,9 +69,15 @@ class ControllerService:
             self.session.declare_subscriber(keys.goal, self.inbox.callback(keys.goal)),
         ]
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
+        heartbeat = HeartbeatPublisher(self.session, keys, SERVICE, self.config.heartbeat.period_s)
         try:
             while not stop.stopped:
-                item = self.inbox.get(timeout_s=0.1)
+                silent_s = time.monotonic() - self._previous_at
+                if self._previous is not None and silent_s > self.config.heartbeat.stall_periods * heartbeat.period_s:
+                    heartbeat.beat("degraded", f"no estimate/state for {silent_s:.1f} s")
+                else:
+                    heartbeat.beat()
+                item = self.inbox.get(timeout_s=heartbeat.poll_s)
                 if item is None:
                     continue
                 key, payload = item
@@ -62,9 +89,11 @@ class ControllerService:
                 except DecodeError as e:
                     self.rejects.reject(key, e)
                     continue
-                publisher.put(encode(self._command(state)))
+                publisher.put(encode(self._command(state, time.monotonic())))
         finally:
-            self.log.info("stopping: %d torque clamps, %d rejected", self.controller.clamp_count, self.rejects.total)
+            self.log.info("stopping: %d torque clamps, %d resumes, %d rejected", self.controller.clamp_count,
+                          self.resumes, self.rejects.total)
+            heartbeat.close()
             token.undeclare()
             for subscriber in subscribers:
                 subscriber.undeclare()
@@ -82,15 +111,47 @@ class ControllerService:
         self._pending_goal = q
         self.log.info("goal %s", np.round(q, 3).tolist())
 
-    def _command(self, state: StateEstimate) -> TorqueCommand:
+    def _resumed(self, state: StateEstimate, now: float) -> str | None:
+        """Why ``state`` does not continue the previous one, or None when it does."""
+        previous = self._previous
+        if previous is None:
+            return None
+        if state.seq <= previous.seq or state.stamp < previous.stamp:
+            return f"sample {state.seq} after {previous.seq}"
+        if state.seq - previous.seq > RESUME_GAP_SAMPLES or now - self._previous_at > RESUME_GAP_S:
+            return f"a gap of {state.seq - previous.seq} samples, {now - self._previous_at:.2f} s"
+        jump = float(np.max(np.abs(np.array(state.q) - np.array(previous.q))))
+        if jump > RESUME_JUMP_RAD:
+            return f"a {jump:.3f} rad jump"
+        return None
+
+    def _payload(self, state: StateEstimate, now: float) -> float:
+        """The estimator's confident payload; across a resume, the last one until it knows one again."""
+        if state.payload_mass_kg > 0.0 or now >= self._payload_held_until:
+            self._payload_kg = state.payload_mass_kg
+            self._payload_held_until = 0.0
+        return self._payload_kg
+
+    def _command(self, state: StateEstimate, now: float) -> TorqueCommand:
         q_hat, v_hat = np.array(state.q), np.array(state.v)
+        why = self._resumed(state, now)
+        self._previous, self._previous_at = state, now
+        if why is not None and self.trajectory is not None:
+            self.resumes += 1
+            if self._pending_goal is None:
+                self._pending_goal = self.trajectory.q1
+            self.trajectory = None  # re-planned below, from where the arm is now
+            if self._payload_kg > 0.0:
+                self._payload_held_until = now + PAYLOAD_HOLD_S
+            self.log.warning("estimate/state resumed after %s: re-planning to the goal from the estimated pose, "
+                             "compensating %.3f kg until the estimator knows the payload", why, self._payload_kg)
         if self._pending_goal is not None or self.trajectory is None:
             start = q_hat if self.trajectory is None else self.trajectory.sample(state.stamp)[0]
             goal = start if self._pending_goal is None else self._pending_goal
             self.trajectory = QuinticTrajectory(start, goal, self.config.controller.mean_speed, t0=state.stamp)
             self._pending_goal = None
         q_d, v_d, _ = self.trajectory.sample(state.stamp)
-        command = self.controller.command(q_hat, v_hat, q_d, v_d, state.payload_mass_kg)
+        command = self.controller.command(q_hat, v_hat, q_d, v_d, self._payload(state, now))
         return TorqueCommand(answers_stamp=state.stamp, answers_seq=state.seq, tau=command.tau.tolist())
 
 

@@ -7,6 +7,7 @@ backwards (the gateway restarted), re-initialises the estimator from the next sa
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -16,6 +17,7 @@ from gateway.sim.plant import JointSample
 from services.estimator.core import EstimatorTick, MassEstimator
 from services.estimator.mass import GraspPoint
 from services.estimator.tare import TareCorrection, TareData
+from shared.heartbeat import HeartbeatPublisher
 from shared.keys import Keys
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from shared.schemas.estimate import MassEstimate, StateEstimate
@@ -59,11 +61,18 @@ class EstimatorService:
         subscriber = self.session.declare_subscriber(keys.joint_state, self.inbox.callback(keys.joint_state))
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
         tare_queries = self.session.declare_queryable(keys.tare, zenoh.handlers.FifoChannel(4))
+        heartbeat = HeartbeatPublisher(self.session, keys, SERVICE, self.config.heartbeat.period_s)
         self.log.info("method %s on %s", self.config.estimator.method, self.config.robot)
+        last_sample_at = time.monotonic()
         try:
             while not stop.stopped:
+                silent_s = time.monotonic() - last_sample_at
+                if silent_s > self.config.heartbeat.stall_periods * heartbeat.period_s:
+                    heartbeat.beat("degraded", f"no joint_state for {silent_s:.1f} s")
+                else:
+                    heartbeat.beat()
                 self._poll_tare(tare_queries)
-                item = self.inbox.get(timeout_s=0.1)
+                item = self.inbox.get(timeout_s=heartbeat.poll_s)
                 if item is None:
                     continue
                 try:
@@ -71,6 +80,7 @@ class EstimatorService:
                 except DecodeError as e:
                     self.rejects.reject(item[0], e)
                     continue
+                last_sample_at = time.monotonic()
                 tick = self._step(message)
                 self._advance_tare()
                 state_pub.put(encode(StateEstimate(
@@ -89,6 +99,7 @@ class EstimatorService:
                           self.inbox.overflows)
             if self._tare_query is not None:
                 self._reply_tare(TareResult(robot=self.config.robot, ok=False, error="the estimator is stopping"))
+            heartbeat.close()
             tare_queries.undeclare()
             token.undeclare()
             subscriber.undeclare()

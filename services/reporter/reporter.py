@@ -10,6 +10,11 @@ States:
 * ``invalid``: nothing usable: no estimate yet, a stale estimator, or a pose where the weight
   cannot be felt (``ill_conditioned``).
 
+An estimator outage (no estimate for ``stale_after_s``, its heartbeat silent for ``stall_periods``
+of its periods, or a new estimator process) never drops the settled value silently: the report
+keeps it in ``last_settled_kg``, flagged ``stale`` until the estimator settles again, and the new
+estimator's reports are ``estimating`` until then.
+
 A grasp or release the estimator detects becomes one :class:`PayloadEvent` (see :meth:`take_events`)
 and forgets the settled value: it was the mass of what the gripper no longer holds.
 """
@@ -24,6 +29,7 @@ from deploy.config import ReporterConfig
 from services.reporter.catalog import best_match
 from shared.schemas.estimate import MassEstimate
 from shared.schemas.event import PayloadEvent
+from shared.schemas.heartbeat import Heartbeat
 from shared.schemas.report import MassReport, ReportState
 
 STD_FLOOR_KG = 0.001
@@ -34,12 +40,16 @@ class _Settled:
     mass_kg: float
     std_kg: float | None
     stamp: float
+    wall_time: float
 
 
 class Reporter:
-    def __init__(self, robot: str, config: ReporterConfig) -> None:
+    """``stall_periods``: estimator heartbeats missed before it counts as stalled."""
+
+    def __init__(self, robot: str, config: ReporterConfig, stall_periods: int = 3) -> None:
         self.robot = robot
         self.config = config
+        self.stall_periods = stall_periods
         self._window: deque[tuple[float, float]] = deque()
         self._latest: MassEstimate | None = None
         self._latest_wall: float | None = None
@@ -48,10 +58,36 @@ class Reporter:
         self._changes_seen: int | None = None
         self._event_pending = False
         self._events: list[PayloadEvent] = []
+        self._estimator_beat: Heartbeat | None = None
+        self._estimator_beat_wall = 0.0
+        self._settled_stale = False
+        self._silent = False
 
     def take_events(self) -> list[PayloadEvent]:
         events, self._events = self._events, []
         return events
+
+    def estimator_heartbeat(self, heartbeat: Heartbeat, wall_time: float) -> None:
+        """A heartbeat of the estimator; one from a new process is an outage of the old one."""
+        previous = self._estimator_beat
+        if previous is not None and heartbeat.pid != previous.pid:
+            self._outage()
+        self._estimator_beat, self._estimator_beat_wall = heartbeat, wall_time
+
+    def _outage(self) -> None:
+        """The estimator stopped: what it settled is unconfirmed, and its successor starts afresh."""
+        self._window.clear()
+        self._state = "estimating"
+        if self._settled is not None:
+            self._settled_stale = True
+
+    def _estimator_silent(self, wall_time: float) -> bool:
+        if self._latest is None or self._latest_wall is None:
+            return True
+        if wall_time - self._latest_wall > self.config.stale_after_s:
+            return True
+        beat = self._estimator_beat
+        return beat is not None and wall_time - self._estimator_beat_wall > self.stall_periods * beat.period_s
 
     def update(self, estimate: MassEstimate, wall_time: float) -> None:
         if self._latest is not None and estimate.stamp < self._latest.stamp:
@@ -63,7 +99,7 @@ class Reporter:
             self._window.clear()
             self._state = "moving"
         elif reason == "still" and estimate.mass_kg is not None:
-            self._state = self._still(estimate)
+            self._state = self._still(estimate, wall_time)
         elif reason in ("ill_conditioned", "theta_threshold", "speed_gate"):
             self._window.clear()
             self._state = "moving" if reason == "speed_gate" else "invalid"
@@ -89,7 +125,7 @@ class Reporter:
         self._events.append(PayloadEvent(robot=self.robot, stamp=estimate.stamp, kind=kind,
                                          mass_before_kg=before, mass_after_kg=after))
 
-    def _still(self, estimate: MassEstimate) -> ReportState:
+    def _still(self, estimate: MassEstimate, wall_time: float) -> ReportState:
         assert estimate.mass_kg is not None
         window = self._window
         window.append((estimate.stamp, estimate.mass_kg))
@@ -102,15 +138,20 @@ class Reporter:
         stable = span >= 0.98 * self.config.settle_window_s and all(abs(m - mean) <= 2 * sigma for m in masses)
         if not stable:
             return "estimating"
-        self._settled = _Settled(estimate.mass_kg, estimate.std_kg, estimate.stamp)
+        self._settled = _Settled(estimate.mass_kg, estimate.std_kg, estimate.stamp, wall_time)
+        self._settled_stale = False
         if abs(estimate.mass_kg) <= max(self.config.no_object_kg, 3 * sigma):
             return "no_object"
         return "settled"
 
     def report(self, wall_time: float) -> MassReport:
+        """The report now; it also notes an estimator outage, which marks the settled value stale."""
         latest = self._latest
-        stale = latest is None or self._latest_wall is None or wall_time - self._latest_wall > self.config.stale_after_s
-        state: ReportState = "invalid" if stale else self._state
+        silent = self._estimator_silent(wall_time)
+        if silent and not self._silent:
+            self._outage()
+        self._silent = silent
+        state: ReportState = "invalid" if silent else self._state
         settled = self._settled
         use_settled = settled is not None and state in ("moving", "settled", "no_object", "invalid")
         if use_settled and settled is not None:
@@ -132,5 +173,8 @@ class Reporter:
             std_kg=std,
             from_settled=use_settled and state != "settled" and state != "no_object",
             settled_stamp=settled.stamp if settled is not None else None,
+            last_settled_kg=settled.mass_kg if settled is not None else None,
+            settled_age_s=round(max(wall_time - settled.wall_time, 0.0), 3) if settled is not None else None,
+            stale=self._settled_stale,
             estimate_reason=latest.reason if latest is not None else "none",
         )

@@ -12,9 +12,11 @@ from collections.abc import Sequence
 import zenoh
 
 from services.reporter.reporter import Reporter
+from shared.heartbeat import HeartbeatPublisher
 from shared.keys import Keys
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from shared.schemas.estimate import MassEstimate
+from shared.schemas.heartbeat import Heartbeat
 from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
 
 SERVICE = "reporter"
@@ -28,7 +30,7 @@ class ReporterService:
         self.config = context.config
         self.log = context.log
         self.keys = Keys(context.config.robot)
-        self.reporter = Reporter(context.config.robot, context.config.reporter)
+        self.reporter = Reporter(context.config.robot, context.config.reporter, context.config.heartbeat.stall_periods)
         self.inbox = Inbox(maxsize=1024)
         self.rejects = RejectCounter(self.log)
         self.queries_answered = 0
@@ -38,6 +40,10 @@ class ReporterService:
         publisher = self.session.declare_publisher(keys.mass)
         events = self.session.declare_publisher(keys.event)
         subscriber = self.session.declare_subscriber(keys.estimate_mass, self.inbox.callback(keys.estimate_mass))
+        estimator_beats = self.session.declare_subscriber(
+            keys.heartbeat("estimator"), self.inbox.callback(keys.heartbeat("estimator"))
+        )
+        heartbeat = HeartbeatPublisher(self.session, keys, SERVICE, self.config.heartbeat.period_s)
         queryable = self.session.declare_queryable(keys.mass, zenoh.handlers.FifoChannel(64))
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
         period = 1.0 / self.config.reporter.publish_rate_hz
@@ -45,11 +51,15 @@ class ReporterService:
         last_state = None
         try:
             while not stop.stopped:
-                item = self.inbox.get(timeout_s=QUERY_POLL_S)
+                heartbeat.beat()
+                item = self.inbox.get(timeout_s=min(QUERY_POLL_S, heartbeat.poll_s))
                 now = time.monotonic()
                 if item is not None:
                     try:
-                        self.reporter.update(decode(item[1], MassEstimate), now)
+                        if item[0] == keys.estimate_mass:
+                            self.reporter.update(decode(item[1], MassEstimate), now)
+                        else:
+                            self.reporter.estimator_heartbeat(decode(item[1], Heartbeat), now)
                     except DecodeError as e:
                         self.rejects.reject(item[0], e)
                 for event in self.reporter.take_events():
@@ -63,8 +73,10 @@ class ReporterService:
                 self._answer_queries(queryable, report)
         finally:
             self.log.info("stopping: %d queries answered, %d rejected", self.queries_answered, self.rejects.total)
+            heartbeat.close()
             token.undeclare()
             queryable.undeclare()
+            estimator_beats.undeclare()
             subscriber.undeclare()
             events.undeclare()
             publisher.undeclare()

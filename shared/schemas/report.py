@@ -26,6 +26,17 @@ class MassReport(WireMessage):
     std_kg: float | None = Field(ge=0, le=100, description="Standard deviation of mass_kg, kg; null if unknown.")
     from_settled: bool = Field(description="True when mass_kg is the last settled value, kept through motion.")
     settled_stamp: float | None = Field(ge=0, description="stamp at which that value settled, s; null if never.")
+    last_settled_kg: float | None = Field(
+        default=None, ge=-100, le=100, description="The last settled mass, whatever the state, kg; null if never."
+    )
+    settled_age_s: float | None = Field(
+        default=None, ge=0, le=1e9, description="Seconds (reporter's wall clock) since it last settled; null if never."
+    )
+    stale: bool = Field(
+        default=False,
+        description="True when last_settled_kg predates an estimator outage (silent, stalled or restarted) and "
+        "has not been confirmed since: the object may have changed while nobody was looking.",
+    )
     estimate_reason: str = Field(max_length=32, description="reason of the newest estimate/mass behind it.")
     catalog_match: str | None = Field(
         default=None, max_length=64,

@@ -1,0 +1,134 @@
+"""Heartbeats: published from each service's main loop, watched by the supervisor and the reporter.
+
+:meth:`HeartbeatPublisher.beat` must be called from the loop that does the service's work, never
+from a thread of its own: a thread would keep beating while the loop is stuck, which is exactly the
+failure a heartbeat exists to reveal. So every main loop must also wake at least every
+:attr:`HeartbeatPublisher.poll_s`, even when it has no input (the estimator without a gateway).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+
+import zenoh
+
+from shared.keys import Keys
+from shared.schemas.codec import DecodeError, decode, encode
+from shared.schemas.heartbeat import Health, Heartbeat
+
+DETAIL_MAX_CHARS = 200
+"""Heartbeat.detail's bound: a longer detail is cut, never a reason for the loop to raise."""
+
+
+class HeartbeatPublisher:
+    """Beats on ``armscale/<robot>/heartbeat/<service>`` at most once per ``period_s``.
+
+    :meth:`beat` is meant to be called on every loop iteration: it counts them (the published
+    ``loop_rate_hz``) and publishes only when a period has passed, or at once when the health changes.
+    Declared on construction; :meth:`close` (or leaving the ``with`` block) undeclares it.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, service: str, period_s: float,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if not period_s > 0:
+            raise ValueError(f"heartbeat period must be positive, got {period_s}")
+        self.service = service
+        self.period_s = period_s
+        self._clock = clock
+        self._publisher = session.declare_publisher(keys.heartbeat(service))
+        self._pid = os.getpid()
+        self._seq = 0
+        self._iterations = 0
+        self._last_beat: float | None = None
+        self._last_health: Health | None = None
+
+    @property
+    def poll_s(self) -> float:
+        """The longest the main loop may block between two :meth:`beat` calls, s."""
+        return self.period_s / 2
+
+    def beat(self, health: Health = "ok", detail: str = "") -> bool:
+        """One loop iteration; True when a heartbeat was published."""
+        now = self._clock()
+        self._iterations += 1
+        last = self._last_beat
+        if last is not None and now - last < self.period_s and health == self._last_health:
+            return False
+        rate = self._iterations / (now - last) if last is not None and now > last else 0.0
+        self._publisher.put(encode(Heartbeat(
+            service=self.service, pid=self._pid, seq=self._seq, period_s=self.period_s,
+            loop_rate_hz=min(rate, 1e6), health=health, detail=detail[:DETAIL_MAX_CHARS],
+        )))
+        self._seq += 1
+        self._iterations = 0
+        self._last_beat = now
+        self._last_health = health
+        return True
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+
+    def __enter__(self) -> HeartbeatPublisher:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class SeenHeartbeat:
+    """The newest heartbeat of a service and when it arrived (``clock`` of the tracker), s."""
+
+    heartbeat: Heartbeat
+    received_at: float
+
+
+class HeartbeatTracker:
+    """The newest heartbeat of every service, fed by a Zenoh subscriber callback.
+
+    The callback only stores the payload and its arrival time under a lock (no decoding, no Zenoh,
+    nothing that blocks); :meth:`latest` decodes, in the caller's thread.
+    """
+
+    def __init__(self, keys: Keys, clock: Callable[[], float] = time.monotonic) -> None:
+        self._prefix = keys.key("heartbeat/")
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._raw: dict[str, tuple[bytes, float]] = {}
+        self.rejected = 0
+
+    @property
+    def key_expr(self) -> str:
+        """What to subscribe to: every service's heartbeat."""
+        return self._prefix + "*"
+
+    def on_sample(self, sample: zenoh.Sample) -> None:
+        service = str(sample.key_expr).removeprefix(self._prefix)
+        payload = bytes(sample.payload.to_bytes())
+        received = self._clock()
+        with self._lock:
+            self._raw[service] = (payload, received)
+
+    def latest(self, service: str) -> SeenHeartbeat | None:
+        """The newest valid heartbeat published as ``service``, or None (none yet, or not decodable)."""
+        with self._lock:
+            raw = self._raw.get(service)
+        if raw is None:
+            return None
+        try:
+            heartbeat = decode(raw[0], Heartbeat)
+        except DecodeError:
+            with self._lock:
+                if self._raw.get(service) is raw:
+                    del self._raw[service]
+                    self.rejected += 1
+            return None
+        if heartbeat.service != service:
+            return None
+        return SeenHeartbeat(heartbeat, raw[1])
