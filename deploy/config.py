@@ -13,6 +13,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from gateway.dynamixel.hardware import DynamixelConfig
+from gateway.safety import SafetyConfig
 from gateway.sim.plant import PlantConfig
 from services.estimator.core import EstimatorConfig
 from services.reporter.catalog import DEFAULT_CATALOG, CatalogObject
@@ -27,6 +28,9 @@ class GatewayConfig(BaseModel):
 
     model_config = _STRICT
     kind: Literal["sim", "dynamixel"] = Field(default="sim", description="Which gateway owns the arm.")
+    safety: SafetyConfig = Field(
+        default_factory=SafetyConfig, description="Command gate, watchdog, safe state and torque limits (both kinds)."
+    )
     dynamixel: DynamixelConfig = Field(default_factory=DynamixelConfig, description="kind = dynamixel: bus, motors.")
     mode: Literal["realtime", "lockstep"] = Field(
         default="realtime",

@@ -87,8 +87,9 @@ class DynamixelConfig(BaseModel):
     fault_budget_s: float = Field(
         default=0.5, gt=0, le=60, description="Faulty cycles for this long in a row put the gateway in error."
     )
-    safe_state: Literal["hold", "torque_off"] = Field(
-        default="hold", description="On deactivate: hold on gravity first, or drop torque at once."
+    shutdown: Literal["hold", "torque_off"] = Field(
+        default="hold", description="On deactivate: hold on gravity first, or drop torque at once. (What the "
+        "gateway does while running without commands is gateway.safety.safe_state.)"
     )
     hold_before_off_s: float = Field(default=0.2, ge=0, le=10, description="hold: time on gravity hold, s.")
 
@@ -191,7 +192,7 @@ class DynamixelArm:
         """Make the arm safe per config, torque off, close the port."""
         if self.bus is not None and self.state in (Lifecycle.ACTIVE, Lifecycle.ERROR):
             try:
-                if self.config.safe_state == "hold" and self.state is Lifecycle.ACTIVE:
+                if self.config.shutdown == "hold" and self.state is Lifecycle.ACTIVE:
                     self._hold(self.config.hold_before_off_s)
                 for device_id in self.ids:
                     self.bus.write(device_id, ct.TORQUE_ENABLE, 0)

@@ -4,9 +4,9 @@ Every cycle, at ``gateway.plant.sample_rate_hz`` (250 Hz by default):
 
 1. one SYNC_READ of Present Current, Velocity and Position (addresses 126-135);
 2. publish ``joint_state``: q in rad and the *measured* torque from Present Current;
-3. one SYNC_WRITE of Goal Current from the latest valid ``torque_command`` (it waits up to
-   ANSWER_WAIT of the period for the answer to this very sample), or gravity hold from the
-   gateway's own model while there is none.
+3. one SYNC_WRITE of Goal Current: the latest valid ``torque_command`` (it waits up to ANSWER_WAIT of
+   the period for the answer to this very sample) through the gateways' safety layer
+   (``gateway/safety.py``: command gate, watchdog, safe state from the gateway's own model, limits).
 
 Short fault bursts are retried within the cycle. Faulty cycles for longer than the fault budget put
 the arm in its error state: the gateway stops commanding (the motors' Bus Watchdog then stops them),
@@ -16,16 +16,16 @@ gravity hold, never from a command sent before the fault.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 
-import numpy as np
-
 from gateway.dynamixel.hardware import DynamixelArm, HardwareError, Lifecycle
 from gateway.dynamixel.protocol import ProtocolError
+from gateway.safety import SafetyLayer
 from shared.keys import Keys
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
-from shared.schemas.command import MAX_COMMAND_AGE_SAMPLES, TorqueCommand
+from shared.schemas.command import TorqueCommand
 from shared.schemas.joint_state import JointState
 from shared.service import EXIT_CONFIG, EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
 
@@ -46,12 +46,13 @@ class DynamixelGateway:
         self.period = 1.0 / context.config.gateway.plant.sample_rate_hz
         self.inbox = Inbox(maxsize=256)
         self.rejects = RejectCounter(self.log)
+        self.safety = SafetyLayer(self.robot, context.config.gateway.safety, self.period)
         self.seq = 0
-        self.command: TorqueCommand | None = None
-        self.hold_cycles = 0
         self.faulty_cycles = 0
         self.watchdog_rearms = 0
-        self._last_write = time.monotonic()
+        self._started = time.monotonic()
+        self._last_write = self._started
+        self._logged_state = self.safety.state
 
     def run(self, stop: StopFlag) -> int:
         try:
@@ -63,20 +64,20 @@ class DynamixelGateway:
         publisher = self.session.declare_publisher(keys.joint_state)
         subscriber = self.session.declare_subscriber(keys.torque_command, self.inbox.callback(keys.torque_command))
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
-        started = time.monotonic()
         try:
             while not stop.stopped:
                 if self.arm.state is not Lifecycle.ACTIVE:
                     self._bring_up(stop)
                     continue
-                self._cycle(publisher, started)
+                self._cycle(publisher)
         finally:
-            self.arm.deactivate()
             bus = self.arm.bus
-            self.log.info("stopping: arm made safe (%s) and torque off; faults %s; %d hold cycles, %d watchdog "
-                          "re-arms, %d rejected", self.config.gateway.dynamixel.safe_state,
-                          dict(bus.faults) if bus else {}, self.hold_cycles, self.watchdog_rearms,
-                          self.rejects.total)
+            faults = dict(bus.faults) if bus else {}
+            self.arm.deactivate()
+            self.log.info("stopping: arm made safe (%s) and torque off; faults %s; %d commands applied, %d watchdog "
+                          "re-arms, %d undecodable, safety %s", self.config.gateway.dynamixel.shutdown, faults,
+                          self.safety.applied_commands, self.watchdog_rearms, self.rejects.total,
+                          self.safety.counts())
             token.undeclare()
             subscriber.undeclare()
             publisher.undeclare()
@@ -84,21 +85,24 @@ class DynamixelGateway:
 
     def _bring_up(self, stop: StopFlag) -> None:
         try:
-            if self.arm.state is Lifecycle.ERROR:
-                self.arm.recover()
-            else:
-                self.arm.activate()
+            q = self.arm.recover() if self.arm.state is Lifecycle.ERROR else self.arm.activate()
         except HardwareError as e:
             self.log.warning("%s; retrying in %.1f s", e, RECOVER_PERIOD_S)
             stop.event.wait(RECOVER_PERIOD_S)
             return
-        self.command = None  # nothing from before the outage is ever applied
+        # Activation wrote gravity hold; the safety layer starts from it, and nothing offered before the
+        # outage is ever applied.
+        self.safety.activate(self._stamp(), tau_now=self.robot.gravity_torque(q))
         self.faulty_cycles = 0
         self._last_write = time.monotonic()
         self.log.info("motors %s active in current mode, holding on gravity", self.arm.ids)
 
-    def _cycle(self, publisher, started: float) -> None:
+    def _stamp(self) -> float:
+        return time.monotonic() - self._started
+
+    def _cycle(self, publisher) -> None:
         cycle_start = time.monotonic()
+        stamp = cycle_start - self._started
         watchdog_s = self.config.gateway.dynamixel.bus_watchdog_s
         try:
             if watchdog_s and cycle_start - self._last_write > 0.9 * watchdog_s:
@@ -107,9 +111,9 @@ class DynamixelGateway:
                 self.log.warning("no Goal Current for %.0f ms (over the %.0f ms Bus Watchdog): re-arming it, "
                                  "holding on gravity", 1e3 * (cycle_start - self._last_write), 1e3 * watchdog_s)
                 self.arm.rearm_watchdog()
-                self.command = None
+                self.safety.activate(stamp)
                 self.watchdog_rearms += 1
-            q, _, tau = self.arm.read()
+            q, v, tau = self.arm.read()
             if self.arm.bus is not None and self.arm.bus.alerts:
                 causes = self.arm.hardware_errors()
                 self.log.error("motor alert %s: torque off; a person must clear it (with torque off)", causes)
@@ -117,10 +121,17 @@ class DynamixelGateway:
                 self.arm.deactivate()
                 self.arm.state = Lifecycle.ERROR
                 return
-            publisher.put(encode(JointState(stamp=cycle_start - started, seq=self.seq, q=q.tolist(),
-                                            tau=tau.tolist(), safe_state="active")))
-            self._drain(self.seq, until=cycle_start + ANSWER_WAIT * self.period)
-            self.arm.write(self._torque(q))
+            self.safety.published(self.seq, stamp)
+            state = self.safety.state
+            publisher.put(encode(JointState(stamp=stamp, seq=self.seq, q=q.tolist(), tau=tau.tolist(),
+                                            safe_state=state,
+                                            safe_reason="" if state == "active" else self.safety.reason[:120])))
+            self._drain(self.seq, stamp, until=cycle_start + ANSWER_WAIT * self.period)
+            decision = self.safety.decide(stamp, q, v)
+            if decision.state != self._logged_state:
+                self._logged_state = decision.state
+                self.log.info("now %s: %s", decision.state, decision.reason)
+            self.arm.write(decision.tau)
             self._last_write = time.monotonic()
             self.faulty_cycles = 0
         except ProtocolError as e:
@@ -135,9 +146,10 @@ class DynamixelGateway:
         self.seq += 1
         remaining = cycle_start + self.period - time.monotonic()
         if remaining > 0:
-            self._drain(self.seq - 1, until=cycle_start + self.period)
+            self._drain(self.seq - 1, stamp, until=cycle_start + self.period)
 
-    def _drain(self, seq: int, until: float) -> None:
+    def _drain(self, seq: int, stamp: float, until: float) -> None:
+        """Offer commands to the safety layer until ``until`` or until the answer to sample ``seq``."""
         while (remaining := until - time.monotonic()) > 0:
             item = self.inbox.get(timeout_s=remaining)
             if item is None:
@@ -147,17 +159,12 @@ class DynamixelGateway:
             except DecodeError as e:
                 self.rejects.reject(item[0], e)
                 continue
-            if command.answers_seq <= seq and (self.command is None or command.answers_seq >= self.command.answers_seq):
-                self.command = command
+            refusal = self.safety.offer(command, stamp)
+            if refusal is not None and self.safety.rejected[refusal] == 1:
+                level = logging.INFO if refusal == "start_guard" else logging.WARNING
+                self.log.log(level, "torque_command refused (%s); further ones are counted only", refusal)
             if command.answers_seq == seq:
                 return
-
-    def _torque(self, q: np.ndarray) -> np.ndarray:
-        command = self.command
-        if command is not None and self.seq - command.answers_seq <= MAX_COMMAND_AGE_SAMPLES:
-            return np.array(command.tau)
-        self.hold_cycles += 1
-        return self.robot.gravity_torque(q)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -36,6 +36,10 @@ class PlantConfig(BaseModel):
     torque_bits: int | None = Field(
         default=10, ge=2, le=24, description="Torque resolution over ±effort limit, bits; None = exact."
     )
+    velocity_unit_rad_s: float = Field(
+        default=0.229 * 2 * 3.141592653589793 / 60, gt=0, le=1.0,
+        description="Resolution of the motors' own velocity reading, rad/s (Dynamixel: 0.229 rev/min).",
+    )
     seed: int = Field(default=0, ge=0, description="Seed of the sensor noise.")
 
 
@@ -126,6 +130,12 @@ class SimulatedArm:
         self.seq = 0
         self.substeps = self._substeps_for(self.q)
         return JointSample(0.0, 0, self.encoder.read(self.q), np.zeros(self.robot.n), np.zeros(self.robot.n, bool))
+
+    def velocity_reading(self) -> np.ndarray:
+        """The motors' own velocity (n,), rad/s, quantized like Dynamixel's Present Velocity; for the
+        gateway's safety layer (damping, velocity limits), never for estimation."""
+        unit = self.config.velocity_unit_rad_s
+        return np.round(self.v / unit) * unit
 
     def set_payload(self, payload: Payload) -> None:
         """Grasp or release: the arm's own dynamics change from the next step on."""

@@ -1,32 +1,30 @@
 """The sim gateway process: the simulated arm behind Zenoh.
 
 It is the clock: it publishes ``joint_state`` every sample and applies the latest valid
-``torque_command``. Until a valid command arrives (and whenever the last one is too old) it holds
-the arm itself with gravity compensation of the empty arm plus damping, so that a missing
-controller never drops the arm.
+``torque_command``, through the gateways' safety layer (``gateway/safety.py``): until a valid command
+arrives, and whenever commands stop, it takes its safe state itself (gravity compensation of the empty
+arm plus damping, by default), so that a missing controller never drops the arm.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 
 import numpy as np
 
+from gateway.safety import SafetyLayer
 from gateway.sim.plant import JointSample, SimulatedArm
 from shared.keys import Keys
 from shared.payload import Payload
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
-from shared.schemas.command import MAX_COMMAND_AGE_SAMPLES, TorqueCommand
+from shared.schemas.command import TorqueCommand
 from shared.schemas.joint_state import JointState
 from shared.schemas.requests import SimPayload
 from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_main
 
 SERVICE = "gateway"
-HOLD_DAMPING = 1.0
-"""N·m·s/rad of damping the gateway's own hold adds to gravity compensation."""
-VELOCITY_SMOOTHING = 0.1
-"""Exponential smoothing of the hold's velocity: ±2 counts of noise differentiated at 250 Hz is ±2.5 rad/s."""
 
 
 class SimGateway:
@@ -51,11 +49,9 @@ class SimGateway:
         self.plant = SimulatedArm(robot, profile.default_payload(gateway.initial_payload_kg), plant_config)
         self.inbox = Inbox(maxsize=256)
         self.rejects = RejectCounter(log)
-        self.stale_commands = 0
-        self.hold_ticks = 0
-        self._command: TorqueCommand | None = None
-        self._last_q: np.ndarray | None = None
-        self._measured_velocity = np.zeros(robot.n)
+        self.safety = SafetyLayer(robot, gateway.safety, self.plant.dt)
+        self._answered_seq = -1
+        self._logged_state = self.safety.state
 
     def run(self, stop: StopFlag) -> int:
         keys = self.keys
@@ -69,20 +65,25 @@ class SimGateway:
         self.log.info("sim %s at %.0f Hz, %s, object %.3f kg", self.profile.name, 1 / self.plant.dt,
                       self.config.gateway.mode, self.plant.payload.mass_kg)
         sample = self.plant.reset(np.array(self.profile.home_pose))
+        self.safety.activate(sample.stamp_s)
         next_tick = time.monotonic()
         try:
             while not stop.stopped:
+                self.safety.published(sample.seq, sample.stamp_s)
                 publisher.put(encode(self._joint_state(sample)))
                 if lockstep:
-                    self._await_answer(sample.seq, stop)
+                    self._await_answer(sample, stop)
                 else:
                     next_tick += self.plant.dt
-                    self._drain(until=next_tick, seq=sample.seq)
-                self._track_velocity(sample)
-                sample = self.plant.step(self._torque(sample))
+                    self._drain(until=next_tick, sample=sample)
+                decision = self.safety.decide(sample.stamp_s, sample.q, self.plant.velocity_reading())
+                if decision.state != self._logged_state:
+                    self._logged_state = decision.state
+                    self.log.info("now %s: %s", decision.state, decision.reason)
+                sample = self.plant.step(decision.tau)
         finally:
-            self.log.info("stopping: arm held on gravity compensation (sim); %d stale commands, %d rejected, "
-                          "%d hold ticks", self.stale_commands, self.rejects.total, self.hold_ticks)
+            self.log.info("stopping: arm held on gravity compensation (sim); %d commands applied, %d undecodable, "
+                          "safety %s", self.safety.applied_commands, self.rejects.total, self.safety.counts())
             token.undeclare()
             for subscriber in subscribers:
                 subscriber.undeclare()
@@ -90,35 +91,38 @@ class SimGateway:
         return EXIT_OK
 
     def _joint_state(self, sample: JointSample) -> JointState:
-        return JointState(
-            stamp=sample.stamp_s, seq=sample.seq, q=sample.q.tolist(), tau=sample.tau_applied.tolist(),
-            safe_state="active" if self._command is not None else "hold",
-        )
+        """The sample, with the state that was in force over the interval its ``tau`` was applied."""
+        state, reason = self.safety.state, self.safety.reason
+        return JointState(stamp=sample.stamp_s, seq=sample.seq, q=sample.q.tolist(), tau=sample.tau_applied.tolist(),
+                          safe_state=state, safe_reason="" if state == "active" else reason[:120])
 
-    def _drain(self, until: float, seq: int) -> None:
+    def _drain(self, until: float, sample: JointSample) -> None:
         """Handle messages until the wall-clock time ``until``."""
         while (remaining := until - time.monotonic()) > 0:
             item = self.inbox.get(timeout_s=remaining)
             if item is not None:
-                self._handle(*item, seq=seq)
+                self._handle(*item, sample=sample)
 
-    def _await_answer(self, seq: int, stop: StopFlag) -> None:
+    def _await_answer(self, sample: JointSample, stop: StopFlag) -> None:
         deadline = time.monotonic() + self.config.gateway.lockstep_timeout_s
         while not stop.stopped and time.monotonic() < deadline:
             item = self.inbox.get(timeout_s=min(0.05, max(deadline - time.monotonic(), 0.0)))
             if item is not None:
-                self._handle(*item, seq=seq)
-                if self._command is not None and self._command.answers_seq == seq:
+                self._handle(*item, sample=sample)
+                if self._answered_seq == sample.seq:
                     return
 
-    def _handle(self, key: str, payload: bytes, seq: int) -> None:
+    def _handle(self, key: str, payload: bytes, sample: JointSample) -> None:
         try:
             if key == self.keys.torque_command:
                 command = decode(payload, TorqueCommand, self.robot.n)
-                if command.answers_seq > seq:
-                    raise DecodeError(f"answers sample {command.answers_seq}, newer than the current {seq}")
-                if self._command is None or command.answers_seq >= self._command.answers_seq:
-                    self._command = command
+                # Lock-step moves on at any answer to this sample, applied or refused: refusing one (as in
+                # the start guard) must not stall the clock for lockstep_timeout_s.
+                self._answered_seq = max(self._answered_seq, command.answers_seq)
+                refusal = self.safety.offer(command, sample.stamp_s)
+                if refusal is not None and self.safety.rejected[refusal] == 1:
+                    level = logging.INFO if refusal == "start_guard" else logging.WARNING
+                    self.log.log(level, "torque_command refused (%s); further ones are counted only", refusal)
             else:
                 request = decode(payload, SimPayload)
                 offset = self.profile.grasp_offset if request.com_offset is None else tuple(request.com_offset)
@@ -128,21 +132,6 @@ class SimGateway:
         except DecodeError as e:
             self.rejects.reject(key, e)
 
-    def _torque(self, sample: JointSample) -> np.ndarray:
-        command = self._command
-        if command is not None and sample.seq - command.answers_seq <= MAX_COMMAND_AGE_SAMPLES:
-            return np.array(command.tau)
-        if command is not None:
-            self.stale_commands += 1
-        self.hold_ticks += 1
-        return self.robot.gravity_torque(sample.q) - HOLD_DAMPING * self._measured_velocity
-
-    def _track_velocity(self, sample: JointSample) -> None:
-        """A smoothed finite difference of the measured positions, for the hold's damping only."""
-        if self._last_q is not None:
-            raw = (sample.q - self._last_q) / self.plant.dt
-            self._measured_velocity += VELOCITY_SMOOTHING * (raw - self._measured_velocity)
-        self._last_q = sample.q
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,5 +23,8 @@ class JointState(WireMessage):
     safe_state: Literal["active", "hold", "damp", "torque_off"] = Field(
         default="active", description="Whether the gateway follows commands (active) or holds the arm itself."
     )
+    safe_reason: str = Field(
+        default="", max_length=120, description="Why the gateway is in its safe state (empty while active)."
+    )
 
     _lengths = field_validator("q", "tau")(check_joint_count)

@@ -1,0 +1,312 @@
+"""The gateways' one safety layer: which command may reach the motors, and how hard it may push.
+
+Both gateways (sim and Dynamixel) run every sample through a :class:`SafetyLayer`:
+
+1. **Command gate.** A decoded, strictly validated ``torque_command`` is applied only if it answers a
+   sample this gateway published in this run (its seq *and* stamp match: a command computed before a
+   gateway restart or a router outage cannot match), is finite, is not future-stamped, is no older than
+   ``command_max_age_s`` by its answered stamp, and does not answer a sample from the start guard
+   (``start_guard_s`` after activation, against a controller left running from before).
+2. **Watchdog.** Without a valid command for ``watchdog_timeout_s`` the gateway takes its configured safe
+   state itself: ``hold`` (gravity of its own model plus damping), ``damp`` or ``torque_off``. It enters
+   it at the sample whose interval would end past the timeout, so no command is ever applied longer than
+   the timeout after it arrived. It leaves only on fresh valid commands, blended in from the safe torque
+   over ``ramp_in_s``.
+3. **Torque limiter.** Every torque, commanded or safe, is clamped to the joint effort limits; effort
+   pushing further past a position limit, or beyond a velocity limit, is zeroed; then its change per
+   sample is limited to ``effort_limit / torque_rise_time_s``. Zeroing goes through the rate limit too,
+   so an applied torque never jumps: it reaches zero within the rise time.
+
+Every rejection, safe-state entry and clamp is counted per reason.
+
+All times are on the gateway's own sample clock (``JointState.stamp``), so the layer behaves the same in
+real time and in lock-step.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, OrderedDict
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from shared.robot_model import RobotModel
+from shared.schemas.command import TorqueCommand
+
+SafeState = Literal["hold", "damp", "torque_off"]
+GatewayState = Literal["active", "hold", "damp", "torque_off"]
+
+#: Published samples remembered for matching commands: a command older than this many samples is stale
+#: anyway (command_max_age_s is at most 1 s, and sample rates are at most 10 kHz).
+_REMEMBERED_SAMPLES = 10_000
+#: Stamps are sums of the sample period; equal stamps may differ by float rounding across processes.
+_STAMP_TOLERANCE_S = 1e-6
+
+
+class SafetyConfig(BaseModel):
+    """What a gateway accepts and applies, and what it does on its own when commands stop."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    command_max_age_s: float = Field(
+        default=0.1, gt=0, le=1.0,
+        description="Apply no command answering a sample older than this (by its answered stamp), s.",
+    )
+    start_guard_s: float = Field(
+        default=0.25, ge=0, le=10.0,
+        description="Ignore commands answering samples from this long after activation, s.",
+    )
+    watchdog_timeout_s: float = Field(
+        default=0.05, gt=0, le=1.0,
+        description="Without a valid command for this long, take safe_state, s.",
+    )
+    safe_state: SafeState = Field(
+        default="hold",
+        description="hold: gravity compensation plus damping (the arm stays put); damp: damping only (the arm "
+        "sinks slowly); torque_off: zero torque (the arm drops).",
+    )
+    damping_nm_s_per_rad: float = Field(
+        default=1.0, ge=0, le=100.0, description="Damping of hold and damp, N·m·s/rad."
+    )
+    ramp_in_s: float = Field(
+        default=0.1, ge=0, le=5.0,
+        description="Leaving the safe state, blend from the safe torque to the commands over this long, s.",
+    )
+    torque_rise_time_s: float = Field(
+        default=0.02, gt=0, le=5.0,
+        description="Rate limit: the shortest time in which a torque may change by its full effort limit, s.",
+    )
+    velocity_limit_scale: float = Field(
+        default=1.0, gt=0, le=10.0,
+        description="Effort that accelerates a joint beyond scale × its URDF velocity limit is zeroed.",
+    )
+
+    @model_validator(mode="after")
+    def _watchdog_within_age(self) -> SafetyConfig:
+        if self.watchdog_timeout_s > self.command_max_age_s:
+            raise ValueError(
+                f"watchdog_timeout_s ({self.watchdog_timeout_s}) must not exceed command_max_age_s "
+                f"({self.command_max_age_s}): a command would be applied after it is stale"
+            )
+        return self
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint bounds (n,) each: effort N·m, velocity rad/s, position rad (±inf where unbounded)."""
+
+    effort: np.ndarray
+    velocity: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @classmethod
+    def of(cls, robot: RobotModel) -> JointLimits:
+        # Pinocchio fills absent URDF limits with huge finite numbers or zeros; both mean "unbounded".
+        def bounded(values: np.ndarray, fallback: float) -> np.ndarray:
+            values = np.asarray(values, dtype=float).copy()
+            values[~np.isfinite(values) | (np.abs(values) >= 1e10)] = fallback
+            return values
+
+        velocity = bounded(robot.velocity_limit, np.inf)
+        velocity[velocity <= 0] = np.inf
+        lower, upper = bounded(robot.lower_limit, -np.inf), bounded(robot.upper_limit, np.inf)
+        unbounded = lower >= upper  # continuous joints
+        lower[unbounded], upper[unbounded] = -np.inf, np.inf
+        return cls(np.array(robot.effort_limit, dtype=float), velocity, lower, upper)
+
+
+class TorqueLimiter:
+    """Clamp, zero at position and velocity limits, and rate-limit every torque that reaches the motors.
+
+    Args:
+        limits: the joints' bounds.
+        dt: sample period, s.
+        rise_time_s: a torque changes by at most ``limits.effort * dt / rise_time_s`` per sample.
+        velocity_scale: zero effort that accelerates a joint beyond ``velocity_scale × limits.velocity``.
+    """
+
+    def __init__(self, limits: JointLimits, dt: float, rise_time_s: float, velocity_scale: float = 1.0) -> None:
+        self.limits = limits
+        self.max_step = limits.effort * dt / rise_time_s
+        self.velocity_bound = velocity_scale * limits.velocity
+        self.previous = np.zeros(limits.effort.shape)
+        self.clamps: Counter[str] = Counter()
+
+    def reset(self, tau: np.ndarray) -> None:
+        """Start the rate limit from ``tau`` (the torque the motors hold now), clamped to the effort limit."""
+        self.previous = np.clip(np.nan_to_num(np.asarray(tau, dtype=float)), -self.limits.effort, self.limits.effort)
+
+    def limit(self, tau: np.ndarray, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The torque (n,) N·m to apply for wish ``tau`` at measured ``q`` rad and ``v`` rad/s."""
+        limits = self.limits
+        target = np.array(tau, dtype=float)
+        non_finite = ~np.isfinite(target)
+        if non_finite.any():
+            self.clamps["non_finite"] += 1
+            target[non_finite] = 0.0
+        over = np.abs(target) > limits.effort
+        if over.any():
+            self.clamps["effort"] += 1
+            target = np.clip(target, -limits.effort, limits.effort)
+        past_limit = ((q > limits.upper) & (target > 0)) | ((q < limits.lower) & (target < 0))
+        if past_limit.any():
+            self.clamps["position"] += 1
+            target[past_limit] = 0.0
+        too_fast = (np.abs(v) > self.velocity_bound) & (target * v > 0)
+        if too_fast.any():
+            self.clamps["velocity"] += 1
+            target[too_fast] = 0.0
+        step = target - self.previous
+        if np.any(np.abs(step) > self.max_step):
+            self.clamps["rate"] += 1
+            step = np.clip(step, -self.max_step, self.max_step)
+        self.previous = self.previous + step
+        return self.previous.copy()
+
+
+@dataclass(frozen=True)
+class SafetyDecision:
+    """What to apply for one sample interval: ``tau`` (n,) N·m, the gateway's state and why."""
+
+    tau: np.ndarray
+    state: GatewayState
+    reason: str
+
+
+class SafetyLayer:
+    """Command gate, watchdog, safe state and limiter of one gateway; see the module docstring.
+
+    Call :meth:`activate` when the motors start taking torque, :meth:`published` for every sample sent,
+    :meth:`offer` for every decoded command, and :meth:`decide` once per sample for the torque to apply.
+
+    Args:
+        robot: the gateway's own model, for the hold's gravity torque and the joint limits.
+        config: the limits and timings.
+        dt: sample period, s.
+    """
+
+    def __init__(self, robot: RobotModel, config: SafetyConfig, dt: float) -> None:
+        self.robot = robot
+        self.config = config
+        self.dt = dt
+        self.limiter = TorqueLimiter(JointLimits.of(robot), dt, config.torque_rise_time_s,
+                                     config.velocity_limit_scale)
+        self.rejected: Counter[str] = Counter()
+        self.safe_entries: Counter[str] = Counter()
+        self.applied_commands = 0
+        self._samples: OrderedDict[int, float] = OrderedDict()
+        self._activated_at: float | None = None
+        self._command: TorqueCommand | None = None
+        self._command_received_at = -np.inf
+        self._state: GatewayState = config.safe_state
+        self._reason = "not active"
+        self._ramp_start: float | None = None
+
+    @property
+    def state(self) -> GatewayState:
+        return self._state
+
+    @property
+    def reason(self) -> str:
+        return self._reason
+
+    def activate(self, stamp: float, tau_now: np.ndarray | None = None) -> None:
+        """The motors take torque from ``stamp`` on; nothing offered before is ever applied."""
+        self._activated_at = stamp
+        self._samples.clear()
+        self._command = None
+        self._command_received_at = -np.inf
+        self._enter_safe(None, f"start guard ({self.config.start_guard_s * 1e3:.0f} ms after activation)")
+        self.limiter.reset(np.zeros(self.robot.n) if tau_now is None else tau_now)
+
+    def published(self, seq: int, stamp: float) -> None:
+        """Remember a sample sent on ``joint_state``: only commands answering these are applied."""
+        self._samples[seq] = stamp
+        while len(self._samples) > _REMEMBERED_SAMPLES:
+            self._samples.popitem(last=False)
+
+    def offer(self, command: TorqueCommand, now: float) -> str | None:
+        """Keep ``command`` as the one to apply if it passes the gate at sample time ``now``.
+
+        Returns None if it passed, else why not (also counted in :attr:`rejected`).
+        """
+        reason = self._rejection(command, now)
+        if reason is not None:
+            self.rejected[reason] += 1
+            return reason
+        if self._command is None or command.answers_seq >= self._command.answers_seq:
+            self._command = command
+            self._command_received_at = now
+        return None
+
+    def decide(self, now: float, q: np.ndarray, v: np.ndarray) -> SafetyDecision:
+        """The torque for the interval that starts at sample time ``now``, at measured ``q``, ``v``."""
+        command = self._command
+        config = self.config
+        safe_tau = self._safe_torque(q, v)
+        # The interval decided now ends at now + dt: a command whose watchdog or age would run out before
+        # then is not applied at all, so none is ever applied past its limits.
+        end = now + self.dt
+        if command is None:
+            wish = safe_tau
+        elif end - self._command_received_at > config.watchdog_timeout_s + _STAMP_TOLERANCE_S:
+            self._command = None
+            self._enter_safe("watchdog", f"watchdog: no valid command for {config.watchdog_timeout_s * 1e3:.0f} ms")
+            wish = safe_tau
+        elif end - command.answers_stamp > config.command_max_age_s + _STAMP_TOLERANCE_S:
+            self._command = None
+            self._enter_safe("stale", f"last command older than {config.command_max_age_s * 1e3:.0f} ms")
+            wish = safe_tau
+        else:
+            if self._state != "active":
+                self._state, self._reason, self._ramp_start = "active", "following commands", now
+            wish = np.asarray(command.tau, dtype=float)
+            if self._ramp_start is not None:
+                blend = 1.0 if config.ramp_in_s == 0 else min((end - self._ramp_start) / config.ramp_in_s, 1.0)
+                wish = safe_tau + blend * (wish - safe_tau)
+                if blend >= 1.0:
+                    self._ramp_start = None
+            self.applied_commands += 1
+        return SafetyDecision(self.limiter.limit(wish, q, v), self._state, self._reason)
+
+    def counts(self) -> dict[str, int]:
+        """Every rejection, safe-state entry and clamp so far, by reason, for logs and health."""
+        return {
+            **{f"rejected_{k}": n for k, n in self.rejected.items()},
+            **{f"safe_{k}": n for k, n in self.safe_entries.items()},
+            **{f"clamp_{k}": n for k, n in self.limiter.clamps.items()},
+        }
+
+    def _rejection(self, command: TorqueCommand, now: float) -> str | None:
+        config = self.config
+        if self._activated_at is None:
+            return "inactive"
+        if len(command.tau) != self.robot.n or not np.all(np.isfinite(command.tau)):
+            return "malformed"
+        if command.answers_stamp > now + _STAMP_TOLERANCE_S:
+            return "future"
+        published = self._samples.get(command.answers_seq)
+        if published is None or abs(published - command.answers_stamp) > _STAMP_TOLERANCE_S:
+            return "unknown_sample"
+        if now - command.answers_stamp > config.command_max_age_s + _STAMP_TOLERANCE_S:
+            return "stale"
+        if command.answers_stamp < self._activated_at + config.start_guard_s - _STAMP_TOLERANCE_S:
+            return "start_guard"
+        return None
+
+    def _enter_safe(self, kind: str | None, reason: str) -> None:
+        """Take the safe state; ``kind`` counts the entry (None: the expected one at activation)."""
+        self._state, self._reason, self._ramp_start = self.config.safe_state, reason, None
+        if kind is not None:
+            self.safe_entries[kind] += 1
+
+    def _safe_torque(self, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+        damping = self.config.damping_nm_s_per_rad * np.asarray(v, dtype=float)
+        if self.config.safe_state == "hold":
+            return self.robot.gravity_torque(q) - damping
+        if self.config.safe_state == "damp":
+            return -damping
+        return np.zeros(self.robot.n)
