@@ -102,7 +102,7 @@ class SupervisorConfig(BaseModel):
         default_factory=lambda: [DEFAULT_ENDPOINT],
         description="Endpoints of the Zenoh router the supervisor runs; empty: use an external zenohd.",
     )
-    restart_backoff_s: float = Field(default=0.5, gt=0, le=60, description="First restart delay, s; doubles.")
+    restart_backoff_s: float = Field(default=0.5, gt=0, le=60, description="Restart delay, s (doubles in a storm).")
     restart_backoff_max_s: float = Field(default=8.0, gt=0, le=600, description="Longest restart delay, s.")
     stop_timeout_s: float = Field(default=1.0, gt=0, le=10, description="Wait per service after SIGTERM, s.")
     storm_restarts: int = Field(

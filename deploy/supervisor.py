@@ -12,8 +12,18 @@ single service can give on its own:
   the stop order holds), and every child is reaped, SIGKILLed with its process group if it ignores
   SIGTERM.
 
-A crashed service is restarted with exponential backoff; one that keeps exiting with code 2 (bad
-configuration or unreachable Zenoh) is given up on, since restarting cannot fix its input.
+A crashed service is restarted after ``restart_backoff_s``; one restarted more than ``storm_restarts``
+times within ``storm_window_s`` is in a restart storm: each further restart waits twice as long as the
+last, the storm is logged as an error and the supervisor's own heartbeat turns ``degraded``. One that
+keeps exiting with code 2 (bad configuration or unreachable Zenoh) is given up on, since restarting
+cannot fix its input.
+
+A service that is alive but stuck (SIGSTOP, a wedged loop) is caught by its heartbeat: silent for
+``heartbeat.stall_periods`` of its periods (or without a first beat ``startup_grace_s`` after it
+started) it is SIGKILLed with its process group and restarted like a crashed one. Silence the
+supervisor cannot blame on the service does not count: while its own Zenoh link to an external
+router is down (the grace starts again when it is back), and while the supervisor itself was not
+scheduled.
 """
 
 from __future__ import annotations
@@ -28,14 +38,17 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 
 import zenoh
 
 from deploy.config import DeploymentConfig
+from shared.heartbeat import HeartbeatPublisher, HeartbeatTracker
+from shared.keys import Keys
 from shared.service import EXIT_CONFIG, EXIT_OK, StopFlag
 from shared.zenoh_session import ZenohSettings, ZenohUnavailableError, open_session
 
@@ -58,7 +71,7 @@ START_ORDER: tuple[str, ...] = ("gateway", "estimator", "reporter", "controller"
 #: first, and the gateway — which makes the arm safe on SIGTERM — is the last one down.
 STOP_PHASES: tuple[tuple[str, ...], ...] = (("controller",), ("reporter", "estimator"), ("gateway",))
 
-#: Up this long, a service counts as healthy again: its next crash restarts after the shortest delay.
+#: Up this long, a service counts as healthy again: an exit with EXIT_CONFIG starts a new count.
 STABLE_AFTER_S = 30.0
 #: Consecutive exits with EXIT_CONFIG after which a service is no longer restarted.
 CONFIG_FAILURES_TO_GIVE_UP = 3
@@ -76,6 +89,10 @@ LogSink = Callable[[str], object]
 
 class RouterUnavailableError(ZenohUnavailableError):
     """The supervisor's own Zenoh router could not listen (usually: the port is taken)."""
+
+
+class HeartbeatLinkError(ZenohUnavailableError):
+    """Without its own router, the supervisor could not join the external one to watch heartbeats."""
 
 
 def _stderr_sink(line: str) -> None:
@@ -104,7 +121,6 @@ class _Child:
     """One service slot; the Popen inside it changes at each restart."""
 
     service: str
-    backoff_s: float
     process: subprocess.Popen[str] | None = None
     reader: threading.Thread | None = None
     started_at: float = 0.0
@@ -112,6 +128,10 @@ class _Child:
     config_failures: int = 0
     restarts: int = 0
     gave_up: bool = False
+    last_exit: int | None = None
+    stall: str | None = None
+    restart_times: deque[float] = field(default_factory=deque)
+    storm: bool = False
 
 
 class Supervisor:
@@ -133,9 +153,7 @@ class Supervisor:
         self._sink = log_sink or _stderr_sink
         self._sink_lock = threading.Lock()
         listed = set(config.supervisor.services)
-        self._children: dict[str, _Child] = {
-            name: _Child(name, config.supervisor.restart_backoff_s) for name in START_ORDER if name in listed
-        }
+        self._children: dict[str, _Child] = {name: _Child(name) for name in START_ORDER if name in listed}
         # _lock guards the children table and is held around every poll()+signal pair, so a child is
         # never reaped by one thread while another signals its (possibly reused) pid.
         self._lock = threading.RLock()
@@ -145,6 +163,15 @@ class Supervisor:
         self._started = False
         self._stopped = False
         self._router: zenoh.Session | None = None
+        self._link: zenoh.Session | None = None
+        self._keys = Keys(config.robot)
+        self._tracker = HeartbeatTracker(self._keys)
+        self._heartbeat_subscriber: zenoh.Subscriber | None = None
+        self._heartbeat: HeartbeatPublisher | None = None
+        self._linked = True
+        self._linked_since = 0.0
+        self._awake_since = 0.0
+        self._last_check: float | None = None
         self._config_file: Path | None = None
         self._monitor: threading.Thread | None = None
         self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -161,6 +188,7 @@ class Supervisor:
         try:
             self._config_file = self._write_config()
             self._open_router()
+            self._watch_heartbeats()
             with self._lock:
                 for child in self._children.values():
                     if self._stopping.is_set():
@@ -190,6 +218,7 @@ class Supervisor:
                 self._stop_children(deadline)
                 self._join_readers(deadline + 0.3)
             finally:
+                self._close_heartbeats()
                 self._close_router()
                 self._remove_config_file()
                 self._finished.set()
@@ -235,6 +264,18 @@ class Supervisor:
         """service -> how many times it was restarted (the first start does not count)."""
         with self._lock:
             return {name: child.restarts for name, child in self._children.items()}
+
+    @property
+    def last_exit_codes(self) -> dict[str, int | None]:
+        """service -> exit code of its latest process that ended (negative: killed by that signal), or None."""
+        with self._lock:
+            return {name: child.last_exit for name, child in self._children.items()}
+
+    @property
+    def in_storm(self) -> frozenset[str]:
+        """Services whose restarts are being rate-limited as a restart storm."""
+        with self._lock:
+            return frozenset(name for name, child in self._children.items() if child.storm)
 
     @property
     def gave_up(self) -> frozenset[str]:
@@ -288,6 +329,32 @@ class Supervisor:
             ) from e
         log.info("Zenoh router listening on %s", ", ".join(listen))
 
+    def _watch_heartbeats(self) -> None:
+        """Subscribe every heartbeat, declare our own: on our router, or over a link to the external one."""
+        session = self._router
+        if session is None:
+            try:
+                session = self._link = open_session(self.config.zenoh)
+            except ZenohUnavailableError as e:
+                raise HeartbeatLinkError(
+                    f"cannot watch heartbeats: {_short_zenoh_error(e)}"
+                ) from e
+        self._heartbeat_subscriber = session.declare_subscriber(self._tracker.key_expr, self._tracker.on_sample)
+        self._heartbeat = HeartbeatPublisher(session, self._keys, "supervisor", self.config.heartbeat.period_s)
+
+    def _close_heartbeats(self) -> None:
+        """Undeclare, then close the link (the router is closed after the children are down)."""
+        with contextlib.suppress(Exception):  # best effort: the process is going away
+            if self._heartbeat is not None:
+                self._heartbeat.close()
+            if self._heartbeat_subscriber is not None:
+                self._heartbeat_subscriber.undeclare()
+        self._heartbeat = self._heartbeat_subscriber = None
+        if self._link is not None:
+            link, self._link = self._link, None
+            with contextlib.suppress(Exception):
+                link.close()
+
     def _spawn(self, child: _Child) -> None:
         """Start one service; caller holds _lock. Its own session keeps terminal signals away from it."""
         assert self._config_file is not None
@@ -328,21 +395,75 @@ class Supervisor:
         while not self._stopping.wait(POLL_S):
             try:
                 self._check_children()
+                self._beat()
             except Exception:  # a bug here must not silently end all restarts
                 log.exception("monitor error")
+
+    def _beat(self) -> None:
+        if self._heartbeat is None:
+            return
+        with self._lock:
+            storms = [f"{c.service} ({len(c.restart_times)} restarts)" for c in self._children.values() if c.storm]
+            given_up = [c.service for c in self._children.values() if c.gave_up]
+        problems = ([f"restart storm: {', '.join(storms)}"] if storms else []) + (
+            [f"gave up on {', '.join(given_up)}"] if given_up else [])
+        self._heartbeat.beat("degraded" if problems else "ok", "; ".join(problems))
+
+    def _update_link(self, now: float) -> None:
+        """Silence is only the services' fault while we are ourselves connected and scheduled."""
+        settings = self.config.heartbeat
+        if self._last_check is not None and now - self._last_check > settings.stall_periods * settings.period_s / 2:
+            self._awake_since = now  # we were not running: what we missed meanwhile proves nothing
+        self._last_check = now
+        if self._link is None:
+            return
+        linked = bool(list(self._link.info.routers_zid()))
+        if linked and not self._linked:
+            self._linked_since = now
+            log.info("Zenoh router back: stall detection resumes after a %.0f s grace", settings.startup_grace_s)
+        elif not linked and self._linked:
+            log.warning("lost the Zenoh router: stall detection paused until it is back")
+        self._linked = linked
+
+    def _check_stall(self, child: _Child, now: float) -> None:
+        """SIGKILL (with its group) a running child whose heartbeat is overdue; caller holds _lock."""
+        assert child.process is not None
+        settings = self.config.heartbeat
+        grace_from = max(child.started_at, self._linked_since)
+        seen = self._tracker.latest(child.service)
+        if seen is not None and seen.heartbeat.pid == child.process.pid and seen.received_at >= grace_from:
+            limit = settings.stall_periods * seen.heartbeat.period_s
+            if now - max(seen.received_at, self._awake_since) <= limit:
+                return
+            why = f"no heartbeat for {now - seen.received_at:.2f} s (limit {limit:.2f} s)"
+        elif now - grace_from <= settings.startup_grace_s:
+            return
+        else:
+            why = f"no heartbeat within {settings.startup_grace_s:.0f} s of its start"
+        log.error("%s (pid %d) stalled: %s; SIGKILL", child.service, child.process.pid, why)
+        child.stall = why
+        self._signal(child, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            child.process.wait(timeout=KILL_WAIT_S)
 
     def _check_children(self) -> None:
         with self._lock:
             if self._stopping.is_set():
                 return
             now = time.monotonic()
+            self._update_link(now)
             for child in self._children.values():
+                if child.storm and self._storm_over(child, now):
+                    log.info("restart storm of %s is over", child.service)
+                    child.storm = False
                 if child.gave_up:
                     continue
                 if child.process is not None and child.restart_at is None:
+                    if self._linked and child.process.poll() is None:
+                        self._check_stall(child, now)
                     code = child.process.poll()
                     if code is not None:
-                        self._on_exit(child, code, now)
+                        self._on_exit(child, code, time.monotonic())
                 elif child.restart_at is not None and now >= child.restart_at:
                     try:
                         self._spawn(child)
@@ -356,11 +477,14 @@ class Supervisor:
 
     def _on_exit(self, child: _Child, code: int, now: float) -> None:
         uptime = now - child.started_at
-        if uptime >= STABLE_AFTER_S:  # it ran fine for a while: this crash is not part of a crash loop
-            child.backoff_s = self.config.supervisor.restart_backoff_s
+        child.last_exit = code
+        if uptime >= STABLE_AFTER_S:  # it ran fine for a while: this exit is not part of a crash loop
             child.config_failures = 0
         child.config_failures = child.config_failures + 1 if code == EXIT_CONFIG else 0
         what = f"{child.service} {_describe_exit(code)} after {uptime:.1f} s"
+        if child.stall is not None:
+            what = f"{child.service} stalled ({child.stall}), {_describe_exit(code)} after {uptime:.1f} s"
+            child.stall = None
         if child.config_failures >= CONFIG_FAILURES_TO_GIVE_UP:
             child.gave_up = True
             child.restart_at = None
@@ -373,10 +497,28 @@ class Supervisor:
         hint = " (bad config or unreachable Zenoh)" if code == EXIT_CONFIG else ""
         log.warning("%s%s; restarting in %.2f s (restart #%d)", what, hint, delay, child.restarts + 1)
 
-    def _schedule_restart(self, child: _Child, now: float) -> float:
+    def _storm_over(self, child: _Child, now: float) -> bool:
+        """Forget restarts older than the storm window; True when the rest are no storm."""
         settings = self.config.supervisor
-        delay = min(child.backoff_s, settings.restart_backoff_max_s)
-        child.backoff_s = min(child.backoff_s * 2, settings.restart_backoff_max_s)
+        times = child.restart_times
+        while times and times[0] < now - settings.storm_window_s:
+            times.popleft()
+        return len(times) <= settings.storm_restarts
+
+    def _schedule_restart(self, child: _Child, now: float) -> float:
+        """The restart delay: the base one, doubling per restart beyond the storm threshold."""
+        settings = self.config.supervisor
+        self._storm_over(child, now)
+        times = child.restart_times
+        times.append(now)
+        excess = len(times) - settings.storm_restarts
+        delay = settings.restart_backoff_s
+        if excess > 0:
+            delay = min(settings.restart_backoff_s * 2**excess, settings.restart_backoff_max_s)
+            if not child.storm:
+                log.error("restart storm: %s restarted %d times within %.0f s; restarts rate-limited, now %.1f s "
+                          "apart and doubling", child.service, len(times), settings.storm_window_s, delay)
+        child.storm = excess > 0
         child.restart_at = now + delay
         return delay
 

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from gateway.dynamixel.hardware import DynamixelArm, HardwareError, Lifecycle
 from gateway.dynamixel.protocol import ProtocolError
 from gateway.safety import SafetyLayer
+from shared.heartbeat import HeartbeatPublisher
 from shared.keys import Keys
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from shared.schemas.command import TorqueCommand
@@ -64,8 +65,14 @@ class DynamixelGateway:
         publisher = self.session.declare_publisher(keys.joint_state)
         subscriber = self.session.declare_subscriber(keys.torque_command, self.inbox.callback(keys.torque_command))
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
+        # Bring-up retries wait RECOVER_PERIOD_S in one go: beating slower than that keeps a gateway that
+        # waits for its bus from being taken for a stalled one.
+        heartbeat = HeartbeatPublisher(self.session, keys, SERVICE,
+                                       max(self.config.heartbeat.period_s, RECOVER_PERIOD_S))
         try:
             while not stop.stopped:
+                active = self.arm.state is Lifecycle.ACTIVE
+                heartbeat.beat("ok" if active else "error", "" if active else f"motors {self.arm.state.name.lower()}")
                 if self.arm.state is not Lifecycle.ACTIVE:
                     self._bring_up(stop)
                     continue
@@ -78,6 +85,7 @@ class DynamixelGateway:
                           "re-arms, %d undecodable, safety %s", self.config.gateway.dynamixel.shutdown, faults,
                           self.safety.applied_commands, self.watchdog_rearms, self.rejects.total,
                           self.safety.counts())
+            heartbeat.close()
             token.undeclare()
             subscriber.undeclare()
             publisher.undeclare()

@@ -16,6 +16,7 @@ import numpy as np
 
 from gateway.safety import SafetyLayer
 from gateway.sim.plant import JointSample, SimulatedArm
+from shared.heartbeat import HeartbeatPublisher
 from shared.keys import Keys
 from shared.payload import Payload
 from shared.schemas.codec import DecodeError, RejectCounter, decode, encode
@@ -61,6 +62,7 @@ class SimGateway:
             self.session.declare_subscriber(keys.sim_payload, self.inbox.callback(keys.sim_payload)),
         ]
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
+        heartbeat = HeartbeatPublisher(self.session, keys, SERVICE, self.config.heartbeat.period_s)
         lockstep = self.config.gateway.mode == "lockstep"
         self.log.info("sim %s at %.0f Hz, %s, object %.3f kg", self.profile.name, 1 / self.plant.dt,
                       self.config.gateway.mode, self.plant.payload.mass_kg)
@@ -69,6 +71,7 @@ class SimGateway:
         next_tick = time.monotonic()
         try:
             while not stop.stopped:
+                heartbeat.beat()
                 self.safety.published(sample.seq, sample.stamp_s)
                 publisher.put(encode(self._joint_state(sample)))
                 if lockstep:
@@ -84,6 +87,7 @@ class SimGateway:
         finally:
             self.log.info("stopping: arm held on gravity compensation (sim); %d commands applied, %d undecodable, "
                           "safety %s", self.safety.applied_commands, self.rejects.total, self.safety.counts())
+            heartbeat.close()
             token.undeclare()
             for subscriber in subscribers:
                 subscriber.undeclare()
