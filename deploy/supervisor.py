@@ -433,6 +433,8 @@ class Supervisor:
         seen = self._tracker.latest(child.service)
         if seen is not None and seen.heartbeat.pid == child.process.pid and seen.received_at >= grace_from:
             limit = settings.stall_periods * seen.heartbeat.period_s
+            if seen.heartbeat.health == "stopping":  # shutting down in order: it has its stop timeout to exit
+                limit = self.config.supervisor.stop_timeout_s
             if now - max(seen.received_at, self._awake_since) <= limit:
                 return
             why = f"no heartbeat for {now - seen.received_at:.2f} s (limit {limit:.2f} s)"

@@ -30,7 +30,7 @@ class HeartbeatPublisher:
 
     :meth:`beat` is meant to be called on every loop iteration: it counts them (the published
     ``loop_rate_hz``) and publishes only when a period has passed, or at once when the health changes.
-    Declared on construction; :meth:`close` (or leaving the ``with`` block) undeclares it.
+    Declared on construction; :meth:`close` (or leaving the ``with`` block) beats ``stopping`` and undeclares it.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, service: str, period_s: float,
@@ -71,6 +71,8 @@ class HeartbeatPublisher:
         return True
 
     def close(self) -> None:
+        """Say ``stopping`` (so the silence that follows is not taken for a stall), then undeclare."""
+        self.beat("stopping")
         self._publisher.undeclare()
 
     def __enter__(self) -> HeartbeatPublisher:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import queue
 import signal
 import sys
@@ -16,7 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, NoReturn, Protocol
 
 import zenoh
 
@@ -110,7 +111,7 @@ class ServiceContext:
 
 def service_main(name: str, description: str | None, build: Callable[[ServiceContext], Service],
                  argv: Sequence[str] | None = None) -> int:
-    """The thin ``main``: parse ``--config``, validate, join Zenoh, run, close.
+    """The thin ``main``: parse ``--config``, validate, join Zenoh, run, close, and end the process.
 
     Exit code 2, with one log line, for a bad configuration or an unreachable Zenoh network.
     """
@@ -137,4 +138,17 @@ def service_main(name: str, description: str | None, build: Callable[[ServiceCon
         log.error("%s", e)
         return EXIT_CONFIG
     with session:
-        return build(ServiceContext(session, config, profile, robot, log)).run(stop)
+        code = build(ServiceContext(session, config, profile, robot, log)).run(stop)
+    end_process(code)
+
+
+def end_process(code: int) -> NoReturn:
+    """Exit now: the service has undeclared everything and closed its session, nothing is left to do.
+
+    Interpreter finalization with Pinocchio and Zenoh loaded takes 0.2-1.6 s (measured on a loaded 2-core
+    machine); skipping it keeps the time from SIGTERM to exit well inside the 2 s a service is given.
+    """
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
+import signal
 import time
 
 import msgpack
 import numpy as np
 import pytest
-from stack_helpers import GRASP_POSE, free_port, plain_session, query_report
+from stack_helpers import GRASP_POSE, free_port, plain_session, query_report, stack_config
 
 from deploy.client import SERVICES, StackClient
 from deploy.config import DeploymentConfig
@@ -181,3 +182,29 @@ def test_watchdog_stops_the_motors_when_the_master_stalls_and_rearming_restores_
     _, _, tau = arm.read()
     assert np.allclose(tau, arm.write(hold), atol=0.05)
     arm.deactivate()
+
+
+def test_a_killed_gateway_process_still_stops_the_motors_by_their_bus_watchdog(emulator):
+    """Layer 3 of the safety design: SIGKILL leaves no process to make the arm safe; the motors do it."""
+    port = free_port()
+    config = stack_config(port, mode="realtime")
+    config.supervisor.services = ["gateway"]
+    config.gateway.kind = "dynamixel"
+    config.gateway.dynamixel.port = emulator.port_path
+    config.gateway.dynamixel.joints = JOINTS
+    config.gateway.dynamixel.bus_watchdog_s = 0.1
+    with Supervisor(config) as supervisor:
+        deadline = time.monotonic() + 30
+        while not all(emulator.read_register(i, ct.TORQUE_ENABLE) for i in range(1, 8)):
+            assert time.monotonic() < deadline, "the gateway never turned torque on"
+            time.sleep(0.05)
+        time.sleep(0.5)  # a few hundred cycles of normal operation
+        assert all(emulator.read_register(i, ct.BUS_WATCHDOG) == 5 for i in range(1, 8))
+        os.kill(supervisor.pids()["gateway"], signal.SIGKILL)
+        killed_at = time.monotonic()
+        while not all(emulator.read_register(i, ct.BUS_WATCHDOG) == 255 for i in range(1, 8)):
+            assert time.monotonic() - killed_at < 1.0, "the motors kept going without their master"
+            time.sleep(0.002)
+        stopped_s = time.monotonic() - killed_at
+    print(f"\nmotors stopped by their Bus Watchdog {stopped_s * 1e3:.0f} ms after SIGKILL of the gateway")
+    assert stopped_s <= 0.1 + 0.1  # the 100 ms watchdog, plus the emulator's tick and a loaded machine

@@ -87,7 +87,9 @@ class Reporter:
         if wall_time - self._latest_wall > self.config.stale_after_s:
             return True
         beat = self._estimator_beat
-        return beat is not None and wall_time - self._estimator_beat_wall > self.stall_periods * beat.period_s
+        if beat is None:
+            return False
+        return beat.health == "stopping" or wall_time - self._estimator_beat_wall > self.stall_periods * beat.period_s
 
     def update(self, estimate: MassEstimate, wall_time: float) -> None:
         if self._latest is not None and estimate.stamp < self._latest.stamp:

@@ -13,9 +13,10 @@ from pydantic import Field
 
 from shared.schemas.base import WireMessage
 
-Health = Literal["ok", "degraded", "safe_state", "error"]
-"""ok: doing its job. degraded: working, with a problem worth a look (detail says which). safe_state: the
-arm is held by the gateway's own safe behaviour, not by commands. error: not doing its job (detail says why)."""
+Health = Literal["ok", "degraded", "safe_state", "error", "stopping"]
+"""ok: doing its job. degraded: working, with a problem worth a look (detail says which). safe_state:
+the arm is held by the gateway's own safe behaviour, not by commands. error: not doing its job (detail
+says why). stopping: the last beat of a process shutting down in order; silence after it is no stall."""
 
 SERVICE_NAME_PATTERN = r"^[a-z][a-z0-9_]{0,31}$"
 
@@ -29,5 +30,5 @@ class Heartbeat(WireMessage):
     seq: int = Field(ge=0, description="Beats since the process started, from 0.")
     period_s: float = Field(gt=0, le=60, description="Beat period, s: silence for 3 periods is a stall.")
     loop_rate_hz: float = Field(ge=0, le=1e6, description="Main-loop iterations per second since the last beat.")
-    health: Health = Field(description="ok | degraded | safe_state | error.")
+    health: Health = Field(description="ok | degraded | safe_state | error | stopping.")
     detail: str = Field(default="", max_length=200, description="Why health is not ok; empty when ok.")
