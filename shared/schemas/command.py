@@ -6,9 +6,6 @@ from pydantic import Field, field_validator
 
 from shared.schemas.base import WireMessage, check_joint_count, joint_field
 
-MAX_COMMAND_AGE_SAMPLES = 25
-"""Gateways apply no command answering a sample older than this (100 ms at 250 Hz)."""
-
 
 class TorqueCommand(WireMessage):
     """A torque for every joint, computed from the joint_state with ``answers_seq``."""
