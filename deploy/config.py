@@ -10,7 +10,7 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from gateway.dynamixel.hardware import DynamixelConfig
 from gateway.safety import SafetyConfig
@@ -18,6 +18,7 @@ from gateway.sim.plant import PlantConfig
 from services.estimator.core import EstimatorConfig
 from services.reporter.catalog import DEFAULT_CATALOG, CatalogObject
 from shared.profiles import DEFAULT_ROBOT
+from shared.zenoh_security import RouterSecurity
 from shared.zenoh_session import DEFAULT_ENDPOINT, ZenohSettings
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -102,6 +103,10 @@ class SupervisorConfig(BaseModel):
         default_factory=lambda: [DEFAULT_ENDPOINT],
         description="Endpoints of the Zenoh router the supervisor runs; empty: use an external zenohd.",
     )
+    router_security: RouterSecurity | None = Field(
+        default=None, description="Harden that router: mutual TLS, passwords, deny-by-default access control and "
+        "message size caps (deploy/secure/); none: open to every local client.",
+    )
     restart_backoff_s: float = Field(default=0.5, gt=0, le=60, description="Restart delay, s (doubles in a storm).")
     restart_backoff_max_s: float = Field(default=8.0, gt=0, le=600, description="Longest restart delay, s.")
     stop_timeout_s: float = Field(default=1.0, gt=0, le=10, description="Wait per service after SIGTERM, s.")
@@ -115,6 +120,16 @@ class SupervisorConfig(BaseModel):
         default_factory=lambda: ["gateway", "estimator", "controller", "reporter"],
         description="Services this machine runs (a two-machine robot splits them).",
     )
+
+    @model_validator(mode="after")
+    def _hardened_router(self) -> SupervisorConfig:
+        if self.router_security is not None:
+            if not self.router_listen:
+                raise ValueError("router_security hardens the supervisor's router: give router_listen")
+            for endpoint in self.router_listen:
+                if not endpoint.startswith("tls/"):
+                    raise ValueError(f"router_listen '{endpoint}' must be tls/... with router_security")
+        return self
 
 
 class DeploymentConfig(BaseModel):
@@ -132,6 +147,18 @@ class DeploymentConfig(BaseModel):
     reporter: ReporterConfig = Field(default_factory=ReporterConfig, description="Reporter service.")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig, description="armscale up.")
     heartbeat: HeartbeatConfig = Field(default_factory=HeartbeatConfig, description="Every service's heartbeat.")
+
+    @model_validator(mode="after")
+    def _service_credentials(self) -> DeploymentConfig:
+        """Credential paths with {service} name a file per service: each of this machine's must exist."""
+        for service in self.supervisor.services:
+            try:
+                self.zenoh.for_service(service)
+            except ValidationError as e:
+                first = e.errors()[0]
+                where = ".".join(str(p) for p in first["loc"])
+                raise ValueError(f"zenoh.{where} for {service}: {first['msg']}") from e
+        return self
 
 
 class ConfigError(ValueError):
@@ -152,4 +179,5 @@ def load_config(path: Path | None) -> DeploymentConfig:
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
-        raise ConfigError(f"{path}: {where}: {first['msg']}") from e
+        prefix = f"{where}: " if where else ""  # a check across sections names its fields in the message
+        raise ConfigError(f"{path}: {prefix}{first['msg']}") from e

@@ -50,7 +50,8 @@ from deploy.config import DeploymentConfig
 from shared.heartbeat import HeartbeatPublisher, HeartbeatTracker
 from shared.keys import Keys
 from shared.service import EXIT_CONFIG, EXIT_OK, StopFlag
-from shared.zenoh_session import ZenohSettings, ZenohUnavailableError, open_session
+from shared.zenoh_security import open_router
+from shared.zenoh_session import ZenohUnavailableError, open_session
 
 #: service -> module run as ``python -m <module> --config FILE``. Tests may point entries at fakes.
 SERVICE_MODULES: dict[str, str] = {
@@ -319,7 +320,7 @@ class Supervisor:
             log.info("no router_listen: services use an external Zenoh router")
             return
         try:
-            self._router = open_session(ZenohSettings(mode="router", connect=[], listen=listen))
+            self._router = open_router(listen, self.config.supervisor.router_security, self.config.robot)
         except ZenohUnavailableError as e:
             where = ", ".join(listen)
             reason = _short_zenoh_error(e.__cause__ or e)
@@ -327,14 +328,15 @@ class Supervisor:
                 f"cannot start the Zenoh router on {where}: {reason} (is another `armscale up` or zenohd "
                 "running? change supervisor.router_listen, or empty it to use an external router)"
             ) from e
-        log.info("Zenoh router listening on %s", ", ".join(listen))
+        hardened = " (mutual TLS, passwords, access control)" if self.config.supervisor.router_security else ""
+        log.info("Zenoh router listening on %s%s", ", ".join(listen), hardened)
 
     def _watch_heartbeats(self) -> None:
         """Subscribe every heartbeat, declare our own: on our router, or over a link to the external one."""
         session = self._router
         if session is None:
             try:
-                session = self._link = open_session(self.config.zenoh)
+                session = self._link = open_session(self.config.zenoh.for_service("supervisor"))
             except ZenohUnavailableError as e:
                 raise HeartbeatLinkError(
                     f"cannot watch heartbeats: {_short_zenoh_error(e)}"

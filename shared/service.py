@@ -155,7 +155,7 @@ def service_main(name: str, description: str | None, build: Callable[[ServiceCon
         return EXIT_CONFIG
     stop = StopFlag().install()
     try:
-        session = open_session(config.zenoh)
+        session = open_session(config.zenoh.for_service(name))
     except ZenohUnavailableError as e:
         log.error("%s", e)
         return EXIT_CONFIG

@@ -1,0 +1,344 @@
+"""The hardened deployment (deploy/secure/): a real hardened Zenoh router and real sessions on 127.0.0.1.
+
+Expectations are written out here from the issue's policy, not derived from shared/zenoh_security.py,
+so a wrong grant there fails a test. Credentials come from deploy/secure/make_certs.sh, into a
+temporary directory, once per test session.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import subprocess
+import threading
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import zenoh
+from stack_helpers import free_port
+
+from shared.keys import Keys
+from shared.zenoh_security import RouterSecurity, open_router
+from shared.zenoh_session import ZenohSettings, open_session
+
+ROOT = Path(__file__).resolve().parent.parent
+SECURE_DIR = ROOT / "deploy" / "secure"
+ROBOT = "justina"
+KEYS = Keys(ROBOT)
+#: Signed by the CA and in the password dictionary, but named by no policy: authenticated, unauthorized.
+INTRUDER = "intruder"
+IDENTITIES = ("gateway", "estimator", "controller", "reporter", "supervisor", "planner", "operator", INTRUDER)
+#: Long enough for declarations and samples to cross the router on a loaded 2-core machine.
+SETTLE_S = 0.5
+
+
+@pytest.fixture(scope="session")
+def secrets(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("secrets")
+    identities = [arg for name in IDENTITIES for arg in ("--identity", name)]
+    subprocess.run(
+        ["bash", str(SECURE_DIR / "make_certs.sh"), "--out", str(out), *identities],
+        check=True, capture_output=True, timeout=60,
+    )
+    return out
+
+
+def router_security(secrets: Path) -> RouterSecurity:
+    return RouterSecurity.model_validate({
+        "tls": {
+            "root_ca_certificate": secrets / "ca.pem", "certificate": secrets / "router.pem",
+            "private_key": secrets / "router.key",
+        },
+        "usrpwd_dictionary_file": secrets / "usrpwd.txt", "subsystems": ["planner"], "operators": ["operator"],
+    })
+
+
+def client_settings(port: int, secrets: Path, cert: str, user: str | None = None,
+                    password_file: Path | None = None) -> ZenohSettings:
+    """A client proving identity ``cert`` by certificate and ``user`` (default: the same) by password."""
+    user = user or cert
+    return ZenohSettings.model_validate({
+        "connect": [f"tls/127.0.0.1:{port}"], "connect_timeout_s": 1.0,
+        "tls": {
+            "root_ca_certificate": secrets / "ca.pem", "certificate": secrets / f"{cert}.pem",
+            "private_key": secrets / f"{cert}.key",
+        },
+        "user": {"username": user, "password_file": password_file or secrets / f"{user}.password"},
+    })
+
+
+@pytest.fixture
+def router(secrets: Path) -> Iterator[int]:
+    """A hardened router on a free port; yields the port."""
+    port = free_port()
+    session = open_router([f"tls/127.0.0.1:{port}"], router_security(secrets), ROBOT)
+    try:
+        yield port
+    finally:
+        session.close()
+
+
+# ------------------------------------------------------------------------------------------------
+# Authentication
+
+
+def _raw_tls_client(port: int, tls: dict[str, object], usrpwd: dict[str, str] | None) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    conf.insert_json5("connect/timeout_ms", "1000")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/link/tls", json.dumps(tls))
+    if usrpwd is not None:
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
+    return zenoh.open(conf)
+
+
+def test_only_a_certificate_and_the_right_password_together_connect(router: int, secrets: Path) -> None:
+    password = (secrets / "planner.password").read_text()
+    wrong = secrets.parent / "wrong.password"
+    wrong.write_text("not-the-password")
+    ca = {"root_ca_certificate": str(secrets / "ca.pem")}
+    cert = {
+        **ca, "enable_mtls": True, "connect_certificate": str(secrets / "planner.pem"),
+        "connect_private_key": str(secrets / "planner.key"),
+    }
+    refused = {
+        "no client certificate": lambda: _raw_tls_client(router, ca, {"user": "planner", "password": password}),
+        "no user/password": lambda: _raw_tls_client(router, cert, None),
+        "wrong password": lambda: open_session(client_settings(router, secrets, "planner", password_file=wrong)),
+        "plain TCP": lambda: open_session(ZenohSettings(connect=[f"tcp/127.0.0.1:{router}"], connect_timeout_s=1)),
+    }
+    outcomes: dict[str, str] = {}
+
+    def attempt(name: str) -> None:
+        try:
+            open_attempt = refused[name]()
+        except Exception as e:  # zenoh's ZError and our ZenohUnavailableError alike: refused
+            outcomes[name] = f"refused: {type(e).__name__}"
+        else:
+            open_attempt.close()
+            outcomes[name] = "connected"
+
+    # In parallel: each refusal costs the 1 s connect timeout.
+    threads = [threading.Thread(target=attempt, args=(name,)) for name in refused]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=10)
+    assert all(outcome.startswith("refused") for outcome in outcomes.values()), outcomes
+    assert set(outcomes) == set(refused)
+    with open_session(client_settings(router, secrets, "planner")):  # the same identity, done right, connects
+        pass
+
+
+# ------------------------------------------------------------------------------------------------
+# Access control: the matrix
+
+
+@dataclass(frozen=True)
+class Check:
+    identity: str
+    action: str
+    key: str
+    expected: bool
+    observed: bool | None = None
+
+    def row(self) -> str:
+        def word(allowed: bool | None) -> str:
+            return "allowed" if allowed else "denied"
+
+        ok = "✓" if self.expected == self.observed else "✗"
+        cells = [self.identity, self.action, f"`{self.key}`", word(self.expected), word(self.observed), ok]
+        return "| " + " | ".join(cells) + " |"
+
+
+#: Who may put on which key, as the issue states it; every other (identity, key) put must be denied.
+#: Keys are under armscale/justina/ unless they start with armscale/.
+PUT_ALLOWED: dict[str, set[str]] = {
+    "joint_state": {"gateway"},
+    "torque_command": {"controller"},
+    "estimate/state": {"estimator"},
+    "estimate/mass": {"estimator"},
+    "mass": {"reporter"},
+    "event": {"reporter"},
+    "goal": {"planner", "operator"},
+    "sim/payload": {"operator"},
+    "heartbeat/estimator": {"estimator"},  # each service beats on its own key only
+    "heartbeat/gateway": {"gateway"},
+    # Super-set key expressions: denied to everyone, whatever they may put on one key below them.
+    "*": set(),
+    "**": set(),
+    "armscale/**": set(),
+}
+#: Who legitimately subscribes each key: the witnesses of a put getting through the router.
+SUBSCRIBERS: dict[str, str] = {
+    "joint_state": "estimator", "torque_command": "gateway", "estimate/state": "controller",
+    "estimate/mass": "reporter", "mass": "operator", "event": "operator", "goal": "controller",
+    "sim/payload": "gateway", "heartbeat/estimator": "reporter", "heartbeat/*": "supervisor",
+}
+#: Eavesdropping: who receives what the legitimate publisher puts on these keys. A subscription to a
+#: super-set key expression is denied as a whole, even to an identity that may subscribe the key itself.
+SUBSCRIBE_ALLOWED: dict[str, set[str]] = {
+    "joint_state": {"estimator"}, "torque_command": {"gateway"}, "mass": {"operator"},
+}
+WILDCARD_SUBSCRIPTIONS = ("armscale/**", "armscale/justina/*")
+PUBLISHERS: dict[str, str] = {"joint_state": "gateway", "torque_command": "controller", "mass": "reporter"}
+QUERY_ALLOWED: dict[str, set[str]] = {
+    "mass": {"planner", "operator"}, "tare": {"operator"}, "*": set(), "armscale/**": set(),
+}
+QUERYABLES: dict[str, str] = {"mass": "reporter", "tare": "estimator"}
+#: Liveliness: a service's token on its own key; a query of them all.
+OWN_TOKEN_ALLOWED = {"gateway", "estimator", "controller", "reporter"}
+LIVELINESS_QUERY_ALLOWED = {"supervisor", "operator"}
+#: Forging another service's token while it is down.
+TOKEN_FORGERS = ("planner", "controller", INTRUDER)
+
+
+def _full(key: str) -> str:
+    return key if key.startswith("armscale/") else KEYS.key(key)
+
+
+class Witnesses:
+    """What reached whom: tags by (receiver, key), from subscriber and queryable callbacks."""
+
+    def __init__(self) -> None:
+        self._received: dict[tuple[str, str], set[str]] = defaultdict(set)
+        self._lock = threading.Lock()
+
+    def add(self, receiver: str, key: str, tag: str) -> None:
+        with self._lock:
+            self._received[(receiver, key)].add(tag)
+
+    def on_sample(self, receiver: str, key: str) -> Callable[[zenoh.Sample], None]:
+        return lambda sample: self.add(receiver, key, sample.payload.to_bytes().decode())
+
+    def on_query(self, receiver: str, key: str) -> Callable[[zenoh.Query], None]:
+        def answer(query: zenoh.Query) -> None:
+            query.reply(query.key_expr, receiver.encode())  # the querier tells local answers from remote ones
+        return answer
+
+    def got(self, receiver: str, tag: str) -> bool:
+        with self._lock:
+            return any(tag in tags for (who, _), tags in self._received.items() if who == receiver)
+
+
+def _tag(identity: str, action: str, key: str) -> str:
+    return f"{identity}|{action}|{key}"
+
+
+def _in_parallel(calls: list[Callable[[], None]]) -> None:
+    """Denied queries each wait for their timeout: wait for them together."""
+    threads = [threading.Thread(target=call) for call in calls]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=10)
+
+
+def _alive(session: zenoh.Session) -> set[str]:
+    replies = session.liveliness().get(KEYS.alive("*"), timeout=1.0)
+    return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+
+
+def run_matrix(port: int, secrets: Path) -> list[Check]:
+    """Every identity tries every action; what got through is what a legitimate peer observed."""
+    witnesses = Witnesses()
+    with contextlib.ExitStack() as stack:
+        def connect(identity: str) -> zenoh.Session:
+            return stack.enter_context(open_session(client_settings(port, secrets, identity)))
+
+        sessions = {identity: connect(identity) for identity in IDENTITIES}
+        # Eavesdroppers have sessions of their own, wildcard ones one more: a legitimate subscriber in the
+        # same session would be handed the sample locally and hide what the router does.
+        eavesdroppers = {(identity, key): connect(identity)
+                         for identity in IDENTITIES for key in ("one", *WILDCARD_SUBSCRIPTIONS)}
+        handles: list[object] = []
+        for key, receiver in SUBSCRIBERS.items():
+            handles.append(sessions[receiver].declare_subscriber(_full(key), witnesses.on_sample(receiver, key)))
+        for identity in IDENTITIES:
+            for key in SUBSCRIBE_ALLOWED:
+                handles.append(eavesdroppers[(identity, "one")].declare_subscriber(
+                    _full(key), witnesses.on_sample(f"eve-{identity}", key)))
+            for key in WILDCARD_SUBSCRIPTIONS:
+                handles.append(eavesdroppers[(identity, key)].declare_subscriber(
+                    key, witnesses.on_sample(f"eve-{identity}-{key}", key)))
+        for key, server in QUERYABLES.items():
+            handles.append(sessions[server].declare_queryable(_full(key), witnesses.on_query(server, key)))
+        tokens = {identity: sessions[identity].liveliness().declare_token(KEYS.alive(identity))
+                  for identity in IDENTITIES}
+        time.sleep(SETTLE_S)
+
+        for identity in IDENTITIES:
+            for key in PUT_ALLOWED:
+                sessions[identity].put(_full(key), _tag(identity, "put", key))
+        for key, publisher in PUBLISHERS.items():
+            sessions[publisher].put(_full(key), _tag(publisher, "publish", key))
+        answered: dict[tuple[str, str], bool] = {}
+        alive_seen: dict[str, set[str]] = {}
+
+        def query(identity: str, key: str) -> None:
+            replies = sessions[identity].get(_full(key), timeout=1.0)
+            answered[(identity, key)] = any(
+                reply.ok is not None and reply.ok.payload.to_bytes().decode() != identity for reply in replies
+            )
+
+        def query_alive(identity: str) -> None:
+            alive_seen[identity] = _alive(sessions[identity])
+
+        _in_parallel([lambda i=i, k=k: query(i, k) for i in IDENTITIES for k in QUERY_ALLOWED]
+                     + [lambda i=i: query_alive(i) for i in IDENTITIES])
+        time.sleep(SETTLE_S)
+
+        checks = []
+        for key, allowed in PUT_ALLOWED.items():
+            for identity in IDENTITIES:
+                # Seen by a legitimate subscriber in another identity's session: it crossed the router.
+                tag = _tag(identity, "put", key)
+                observed = any(witnesses.got(receiver, tag) for receiver in set(SUBSCRIBERS.values()) - {identity})
+                checks.append(Check(identity, "put", _full(key), identity in allowed, observed))
+        for key, allowed in SUBSCRIBE_ALLOWED.items():
+            tag = _tag(PUBLISHERS[key], "publish", key)
+            for identity in set(IDENTITIES) - {PUBLISHERS[key]}:
+                for subscribed in (_full(key), *WILDCARD_SUBSCRIPTIONS):
+                    receiver = f"eve-{identity}" if subscribed == _full(key) else f"eve-{identity}-{subscribed}"
+                    observed = witnesses.got(receiver, tag)
+                    action = f"subscribe `{subscribed}`, receive"
+                    expected = identity in allowed and subscribed == _full(key)
+                    checks.append(Check(identity, action, _full(key), expected, observed))
+        for key, allowed in QUERY_ALLOWED.items():
+            for identity in IDENTITIES:
+                checks.append(Check(identity, "query", _full(key), identity in allowed, answered[(identity, key)]))
+        for identity in IDENTITIES:
+            # Seen by a liveliness query from another session (the supervisor's own token is local to it).
+            observed = KEYS.alive(identity) in alive_seen["operator" if identity == "supervisor" else "supervisor"]
+            checks.append(Check(identity, "liveliness token", KEYS.alive("<own>"), identity in OWN_TOKEN_ALLOWED,
+                                observed))
+        for identity in IDENTITIES:
+            checks.append(Check(identity, "liveliness query", KEYS.alive("*"), identity in LIVELINESS_QUERY_ALLOWED,
+                                bool(alive_seen[identity] - {KEYS.alive(identity)})))
+        tokens["gateway"].undeclare()
+        for identity in TOKEN_FORGERS:
+            forged = sessions[identity].liveliness().declare_token(KEYS.alive("gateway"))
+            time.sleep(0.2)
+            observed = KEYS.alive("gateway") in _alive(sessions["supervisor"])
+            forged.undeclare()
+            checks.append(Check(identity, "liveliness token", KEYS.alive("gateway"), False, observed))
+        return checks
+
+
+def test_acl_matrix(router: int, secrets: Path) -> None:
+    checks = run_matrix(router, secrets)
+    table = "\n".join([
+        "| identity | action | key | expected | observed | |", "|---|---|---|---|---|---|",
+        *(check.row() for check in checks),
+    ])
+    out = Path(os.environ.get("ARMSCALE_ACL_MATRIX", secrets.parent / "acl_matrix.md"))
+    out.write_text(table + "\n")
+    wrong = [check.row() for check in checks if check.expected != check.observed]
+    assert not wrong, "\n".join(["ACL matrix mismatches (see " + str(out) + "):", *wrong])
