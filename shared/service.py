@@ -109,15 +109,39 @@ class ServiceContext:
     log: logging.Logger
 
 
+def load_deployment(path: Path | None) -> tuple[DeploymentConfig, RobotProfile, RobotModel]:
+    """The deployment in ``path`` with its robot, checked as a whole and with no I/O to the arm.
+
+    Raises ConfigError naming the field at fault: ``robot`` when its profile or model cannot be
+    loaded, ``gateway.dynamixel`` when a Dynamixel gateway's motors do not fit the arm's joints.
+    """
+    from deploy.config import ConfigError, load_config
+    from gateway.dynamixel.hardware import DynamixelArm, HardwareError
+    from shared.profiles import ProfileError, load_profile, load_robot
+    from shared.robot_model import RobotModelError
+
+    config = load_config(path)
+    source = "" if path is None else f"{path}: "
+    try:
+        profile = load_profile(config.robot)
+        robot = load_robot(profile)
+    except (ProfileError, RobotModelError) as e:
+        raise ConfigError(f"{source}robot: {e}") from e
+    if config.gateway.kind == "dynamixel":
+        try:
+            DynamixelArm(robot, config.gateway.dynamixel).configure()
+        except HardwareError as e:
+            raise ConfigError(f"{source}gateway.dynamixel: {e}") from e
+    return config, profile, robot
+
+
 def service_main(name: str, description: str | None, build: Callable[[ServiceContext], Service],
                  argv: Sequence[str] | None = None) -> int:
     """The thin ``main``: parse ``--config``, validate, join Zenoh, run, close, and end the process.
 
     Exit code 2, with one log line, for a bad configuration or an unreachable Zenoh network.
     """
-    from deploy.config import ConfigError, load_config
-    from shared.profiles import ProfileError, load_profile, load_robot
-    from shared.robot_model import RobotModelError
+    from deploy.config import ConfigError
     from shared.zenoh_session import ZenohUnavailableError, open_session
 
     parser = argparse.ArgumentParser(prog=f"armscale-{name}", description=description)
@@ -125,10 +149,8 @@ def service_main(name: str, description: str | None, build: Callable[[ServiceCon
     args = parser.parse_args(argv)
     log = configure_logging(name)
     try:
-        config = load_config(args.config)
-        profile = load_profile(config.robot)
-        robot = load_robot(profile)
-    except (ConfigError, ProfileError, RobotModelError) as e:
+        config, profile, robot = load_deployment(args.config)
+    except ConfigError as e:
         log.error("bad configuration: %s", e)
         return EXIT_CONFIG
     stop = StopFlag().install()
