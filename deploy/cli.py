@@ -185,7 +185,9 @@ def _simulate(args: argparse.Namespace) -> int:
         prepare(config)
     except ValidationError as e:
         raise UsageError(_describe(e)) from e
-    except (ProfileError, RobotModelError, ValueError) as e:
+    except (ProfileError, RobotModelError) as e:
+        raise UsageError(f"{_option_at_fault(args, e)}: {e}") from e
+    except ValueError as e:
         raise UsageError(str(e)) from e
     result = run(config)
     if args.plot is not None:
@@ -202,13 +204,15 @@ def _simulate(args: argparse.Namespace) -> int:
 
 
 def _up(args: argparse.Namespace) -> int:
-    from deploy.config import ConfigError, load_config
+    from deploy.config import ConfigError
     from deploy.supervisor import Supervisor
-    from shared.service import configure_logging
+    from shared.service import configure_logging, load_deployment
     from shared.zenoh_session import ZenohUnavailableError
 
     try:
-        config = load_config(args.config)
+        # The whole deployment, robot and motors included, is checked here: a bad one would otherwise
+        # start the router and every service only for each of them to exit with the same error.
+        config, _, _ = load_deployment(args.config)
     except ConfigError as e:
         raise UsageError(str(e)) from e
     configure_logging("supervisor")
@@ -369,6 +373,13 @@ _OPTION_OF_FIELD = {
     "seed": "--seed", "noise_counts": "--noise-counts", "param_error": "--param-error", "robot": "--robot",
     "urdf": "--urdf", "base_frame": "--base", "tip_frame": "--tip",
 }
+
+
+def _option_at_fault(args: argparse.Namespace, error: ProfileError | RobotModelError) -> str:
+    """The simulate option whose value the profile or model error is about."""
+    if args.urdf is None:
+        return "--robot"
+    return _OPTION_OF_FIELD.get(getattr(error, "field", None) or "urdf", "--urdf")
 
 
 def _describe(error: ValidationError) -> str:

@@ -23,7 +23,15 @@ from shared.payload import Payload
 
 
 class RobotModelError(ValueError):
-    """A URDF, frame or joint choice that cannot describe an arm chain."""
+    """A URDF, frame or joint choice that cannot describe an arm chain.
+
+    ``field`` is the input at fault (``urdf``, ``base_frame``, ``tip_frame``) when there is one, so
+    that a caller can name its own option or config key for it.
+    """
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 @dataclass(frozen=True)
@@ -57,11 +65,11 @@ class RobotModel:
     ) -> None:
         path = Path(urdf_path)
         if not path.is_file():
-            raise RobotModelError(f"URDF not found: {path}")
+            raise RobotModelError(f"URDF not found: {path}", field="urdf")
         try:
             full = pin.buildModelFromUrdf(str(path))
         except (RuntimeError, ValueError) as e:
-            raise RobotModelError(f"cannot parse URDF {path}: {e}") from e
+            raise RobotModelError(f"cannot parse URDF {path}: {e}", field="urdf") from e
         self.urdf_path = path
         self.base_frame = base_frame
         self.tip_frame = tip_frame
@@ -255,17 +263,20 @@ class RobotModel:
 def _reduce_to_chain(
     full: pin.Model, base_frame: str, tip_frame: str, locked_values: dict[str, float]
 ) -> pin.Model:
-    for name in (base_frame, tip_frame):
+    for field, name in (("base_frame", base_frame), ("tip_frame", tip_frame)):
         if not full.existFrame(name):
-            raise RobotModelError(f"frame '{name}' is not in the URDF (frames: {[f.name for f in full.frames]})")
+            raise RobotModelError(
+                f"frame '{name}' is not in the URDF (frames: {[f.name for f in full.frames]})", field=field
+            )
     base_joint = full.frames[full.getFrameId(base_frame)].parentJoint
     tip_joint = full.frames[full.getFrameId(tip_frame)].parentJoint
     upstream_of_base = set(full.supports[base_joint])
     chain = [j for j in full.supports[tip_joint] if j not in upstream_of_base]
     if base_joint not in full.supports[tip_joint]:
-        raise RobotModelError(f"tip frame '{tip_frame}' is not downstream of base frame '{base_frame}'")
+        raise RobotModelError(f"tip frame '{tip_frame}' is not downstream of base frame '{base_frame}'",
+                              field="tip_frame")
     if not chain:
-        raise RobotModelError(f"no joint moves between '{base_frame}' and '{tip_frame}'")
+        raise RobotModelError(f"no joint moves between '{base_frame}' and '{tip_frame}'", field="tip_frame")
     for joint_id in chain:
         if full.joints[joint_id].nv != 1:
             raise RobotModelError(

@@ -14,6 +14,9 @@ from shared.schemas.base import WireMessage
 MAX_MESSAGE_BYTES = 64 * 1024
 """No armscale message comes near this (a 64-joint joint_state is ~1.2 kB); anything larger is hostile."""
 
+REJECT_LOG_INTERVAL_S = 2.0
+"""A flood of bad messages logs one line per this interval, not one per message."""
+
 M = TypeVar("M", bound=WireMessage)
 
 
@@ -47,9 +50,12 @@ def decode(payload: bytes, cls: type[M], n_joints: int | None = None) -> M:
 
 
 class RejectCounter:
-    """Counts rejected messages per key and logs them at most once per ``interval_s``."""
+    """Counts rejected messages per key and logs them at most once per ``interval_s``.
 
-    def __init__(self, logger: logging.Logger, interval_s: float = 2.0) -> None:
+    Each line carries the running total too, so the latest line tells how many were rejected in all.
+    """
+
+    def __init__(self, logger: logging.Logger, interval_s: float = REJECT_LOG_INTERVAL_S) -> None:
         self.logger = logger
         self.interval_s = interval_s
         self.counts: dict[str, int] = {}
@@ -61,7 +67,8 @@ class RejectCounter:
         self._unlogged += 1
         now = time.monotonic()
         if now - self._last_log >= self.interval_s:
-            self.logger.warning("dropped %d malformed message(s), latest on %s: %s", self._unlogged, key, error)
+            self.logger.warning("dropped %d malformed message(s) (%d in all), latest on %s: %s", self._unlogged,
+                                self.total, key, error)
             self._last_log = now
             self._unlogged = 0
 
