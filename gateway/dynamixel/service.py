@@ -71,8 +71,12 @@ class DynamixelGateway:
                                        max(self.config.heartbeat.period_s, RECOVER_PERIOD_S))
         try:
             while not stop.stopped:
-                active = self.arm.state is Lifecycle.ACTIVE
-                heartbeat.beat("ok" if active else "error", "" if active else f"motors {self.arm.state.name.lower()}")
+                if self.arm.state is not Lifecycle.ACTIVE:
+                    heartbeat.beat("error", f"motors {self.arm.state.name.lower()}")
+                elif self.safety.state != "active":
+                    heartbeat.beat("safe_state", self.safety.reason)
+                else:
+                    heartbeat.beat()
                 if self.arm.state is not Lifecycle.ACTIVE:
                     self._bring_up(stop)
                     continue

@@ -71,7 +71,8 @@ class SimGateway:
         next_tick = time.monotonic()
         try:
             while not stop.stopped:
-                heartbeat.beat()
+                following = self.safety.state == "active"
+                heartbeat.beat("ok" if following else "safe_state", "" if following else self.safety.reason)
                 self.safety.published(sample.seq, sample.stamp_s)
                 publisher.put(encode(self._joint_state(sample)))
                 if lockstep:
