@@ -116,8 +116,15 @@ def watches_liveliness(key_expr: str) -> list[Grant]:
 
 
 def service_grants(keys: Keys, service: str) -> list[Grant]:
-    """A service's own liveliness token and heartbeat."""
-    return holds_token(keys.alive(service)) + publishes(keys.heartbeat(service))
+    """A service's own liveliness token and heartbeat.
+
+    The supervisor subscribes ``heartbeat/*``, and a declaration passes only a rule whose key
+    includes it: without that grant no heartbeat publisher learns of the supervisor, and none beats.
+    """
+    return [
+        *holds_token(keys.alive(service)), *publishes(keys.heartbeat(service)),
+        Grant(("declare_subscriber",), "egress", keys.heartbeat("*")),
+    ]
 
 
 def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str, list[Grant]]:
@@ -189,7 +196,7 @@ def size_caps(keys: Keys) -> dict[str, int]:
         keys.event: 512,                    # 150 B
         keys.goal: 256,                     # 70 B
         keys.sim_payload: 256,              # 60 B
-        keys.tare: 8192,                    # the reply, with a 4096-character path: 4.8 KiB
+        keys.tare: 16384,                   # the reply, with a 4096-character path: 4.8 KiB
         keys.heartbeat("*"): 1024,          # 200-character detail: 312 B
         # Every other key: nothing larger than the codec would ever accept crosses the router.
         "**": MAX_MESSAGE_BYTES,

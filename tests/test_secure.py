@@ -13,6 +13,7 @@ import os
 import subprocess
 import threading
 import time
+import tomllib
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -20,11 +21,23 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from stack_helpers import free_port
+from stack_helpers import GRASP_POSE, free_port
 
+from deploy.client import SERVICES, StackClient, StackUnavailableError
+from deploy.config import ConfigError, DeploymentConfig, load_config
+from deploy.supervisor import Supervisor
 from shared.keys import Keys
-from shared.zenoh_security import RouterSecurity, open_router
-from shared.zenoh_session import ZenohSettings, open_session
+from shared.schemas.codec import MAX_MESSAGE_BYTES, encode
+from shared.schemas.command import TorqueCommand
+from shared.schemas.estimate import MassEstimate, StateEstimate
+from shared.schemas.event import PayloadEvent
+from shared.schemas.heartbeat import Heartbeat
+from shared.schemas.joint_state import JointState
+from shared.schemas.report import MassReport
+from shared.schemas.requests import Goal, SimPayload
+from shared.schemas.tare import TareRequest, TareResult
+from shared.zenoh_security import RouterSecurity, open_router, size_caps
+from shared.zenoh_session import UserPasswordSettings, ZenohSettings, ZenohUnavailableError, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SECURE_DIR = ROOT / "deploy" / "secure"
@@ -342,3 +355,163 @@ def test_acl_matrix(router: int, secrets: Path) -> None:
     out.write_text(table + "\n")
     wrong = [check.row() for check in checks if check.expected != check.observed]
     assert not wrong, "\n".join(["ACL matrix mismatches (see " + str(out) + "):", *wrong])
+
+
+# ------------------------------------------------------------------------------------------------
+# Message size caps
+
+
+def _largest_legitimate_messages(joints: int) -> dict[str, bytes]:
+    """The largest message each key carries: longest strings the schemas allow, every optional field set."""
+    values = [-123.456789012345] * joints  # float64 on the wire, whatever the value
+    big = 2**62
+    return {
+        KEYS.joint_state: encode(JointState(stamp=1e9, seq=big, q=values, tau=values, safe_state="torque_off",
+                                            safe_reason="x" * 120)),
+        KEYS.torque_command: encode(TorqueCommand(answers_stamp=1e9, answers_seq=big, tau=values)),
+        KEYS.estimate_state: encode(StateEstimate(stamp=1e9, seq=big, q=values, v=values, payload_mass_kg=99.5)),
+        KEYS.estimate_mass: encode(MassEstimate(stamp=1e9, seq=big, mass_kg=99.5, std_kg=99.5, reason="x" * 32,
+                                                method="x" * 16, payload_changes=big, change_from_kg=99.5,
+                                                change_to_kg=99.5)),
+        KEYS.mass: encode(MassReport(robot="x" * 64, stamp=1e9, state="estimating", mass_kg=99.5, std_kg=99.5,
+                                     from_settled=True, settled_stamp=1e9, last_settled_kg=99.5, settled_age_s=1e8,
+                                     stale=True, estimate_reason="x" * 32, catalog_match="x" * 64,
+                                     catalog_probability=0.5)),
+        KEYS.event: encode(PayloadEvent(robot="x" * 64, stamp=1e9, kind="change", mass_before_kg=99.5,
+                                        mass_after_kg=99.5)),
+        KEYS.goal: encode(Goal(q=values)),
+        KEYS.sim_payload: encode(SimPayload(mass_kg=99.5, com_offset=[1.5, 1.5, 1.5])),
+        KEYS.tare: max(
+            encode(TareRequest(duration_s=59.5)),
+            encode(TareResult(robot="x" * 64, ok=False, error="x" * 512, samples=big, rms_residual_nm=1.5,
+                              rms_after_nm=1.5, path="x" * 4096)),
+            key=len,
+        ),
+        KEYS.heartbeat("*"): encode(Heartbeat(service="x" * 32, pid=2**31 - 1, seq=big, period_s=59.5,
+                                              loop_rate_hz=1e6, health="safe_state", detail="x" * 200)),
+    }
+
+
+def test_size_caps_leave_twice_the_largest_legitimate_message():
+    from shared.profiles import load_profile
+
+    joints = max(len(load_profile(robot).grasp_pose) for robot in ("justina", "katana"))
+    caps = size_caps(KEYS)
+    largest = _largest_legitimate_messages(joints)
+    assert set(caps) == {*largest, "**"}, "every key the stack uses has a cap of its own"
+    for key, message in largest.items():
+        assert 2 * len(message) <= caps[key] <= MAX_MESSAGE_BYTES, f"{key}: {len(message)} B against {caps[key]} B"
+    assert caps["**"] == MAX_MESSAGE_BYTES
+
+
+def test_router_drops_messages_over_the_cap_of_their_key(router: int, secrets: Path) -> None:
+    received: list[int] = []
+    cap = size_caps(KEYS)[KEYS.joint_state]
+    with (open_session(client_settings(router, secrets, "estimator")) as estimator,
+          open_session(client_settings(router, secrets, "gateway")) as gateway,
+          open_session(client_settings(router, secrets, "reporter")) as reporter,
+          open_session(client_settings(router, secrets, "planner")) as planner):
+        estimator.declare_subscriber(KEYS.joint_state, lambda sample: received.append(len(sample.payload)))
+        oversized_reply = b"x" * (size_caps(KEYS)[KEYS.mass] + 1)
+        reporter.declare_queryable(KEYS.mass, lambda query: query.reply(KEYS.mass, oversized_reply))
+        time.sleep(SETTLE_S)
+        for size in (cap, cap + 1, MAX_MESSAGE_BYTES + 1):
+            gateway.put(KEYS.joint_state, b"x" * size)
+        replies = [reply for reply in planner.get(KEYS.mass, timeout=1.0) if reply.ok is not None]
+        time.sleep(SETTLE_S)
+    assert received == [cap], "the cap itself passes, one byte more is dropped"
+    assert replies == [], "an oversized reply is dropped too"
+
+
+# ------------------------------------------------------------------------------------------------
+# Deployment files and settings
+
+
+@pytest.fixture
+def repo_with_secrets(secrets: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A working directory where deploy/secure/secrets holds the generated credentials."""
+    (tmp_path / "deploy" / "secure").mkdir(parents=True)
+    (tmp_path / "deploy" / "secure" / "secrets").symlink_to(secrets)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ARMSCALE_PLANNER_PASSWORD", (secrets / "planner.password").read_text())
+    return tmp_path
+
+
+def test_shipped_secure_deployment_files_validate(repo_with_secrets: Path) -> None:
+    main = load_config(SECURE_DIR / "main.toml")
+    assert main.supervisor.router_security is not None and main.supervisor.router_security.operators == ["operator"]
+    assert main.zenoh.for_service("controller").user is not None
+    assert main.zenoh.for_service("controller").user.username == "controller"
+    arm = load_config(SECURE_DIR / "arm.toml")
+    assert arm.supervisor.services == ["gateway"]
+    for identity in ("planner", "operator"):
+        client = load_config(SECURE_DIR / f"{identity}.toml")
+        assert client.zenoh.user is not None and client.zenoh.user.username == identity
+        assert client.zenoh.unresolved() == []
+        assert client.zenoh.user.password() == (repo_with_secrets / "deploy/secure/secrets" /
+                                                f"{identity}.password").read_text()
+
+
+def test_missing_credentials_are_one_line_errors_naming_the_field(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)  # no deploy/secure/secrets here
+    for name, field in [("main.toml", "zenoh.tls.root_ca_certificate"), ("arm.toml", "zenoh.tls.root_ca_certificate"),
+                        ("planner.toml", "zenoh.tls.root_ca_certificate")]:
+        with pytest.raises(ConfigError) as error:
+            load_config(SECURE_DIR / name)
+        message = str(error.value)
+        assert "\n" not in message and field in message and "no such file" in message, message
+
+
+def test_a_service_placeholder_left_or_a_missing_password_is_a_clear_error(secrets: Path, monkeypatch) -> None:
+    settings = client_settings(free_port(), secrets, "planner").model_dump()
+    settings["tls"]["certificate"] = str(secrets / "{service}.pem")
+    with pytest.raises(ZenohUnavailableError, match=r"zenoh\.tls\.certificate holds \{service\}"):
+        open_session(ZenohSettings.model_validate(settings))
+    monkeypatch.delenv("ARMSCALE_TEST_PASSWORD", raising=False)
+    user = UserPasswordSettings(username="planner", password_env="ARMSCALE_TEST_PASSWORD")
+    with pytest.raises(ValueError, match="ARMSCALE_TEST_PASSWORD"):
+        user.password()
+    with pytest.raises(ValueError, match="exactly one"):
+        UserPasswordSettings(username="planner")
+    with pytest.raises(ValueError, match="must be tls/"):
+        ZenohSettings.model_validate({**settings, "connect": ["tcp/127.0.0.1:7447"]})
+
+
+# ------------------------------------------------------------------------------------------------
+# The hardened stack end to end
+
+
+def test_hardened_stack_answers_the_planner_and_moves_on_its_goal(repo_with_secrets: Path) -> None:
+    """main.toml with all four services and a local endpoint: the services run under their own identities."""
+    port = free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    data = tomllib.loads((SECURE_DIR / "main.toml").read_text())
+    data["zenoh"]["connect"] = [endpoint]
+    data["supervisor"] |= {"router_listen": [endpoint], "services": list(SERVICES)}
+    data["gateway"] = {"mode": "lockstep", "initial_payload_kg": 0.25}
+    config = DeploymentConfig.model_validate(data)
+    planner_data = tomllib.loads((SECURE_DIR / "planner.toml").read_text())
+    planner_data["zenoh"]["connect"] = [endpoint]
+    planner = DeploymentConfig.model_validate(planner_data)
+    with Supervisor(config) as supervisor, open_session(planner.zenoh) as session:
+        client = StackClient(session, ROBOT)
+        # The planner may not list the services (liveliness): its first answered query says they are up.
+        _report_when(client, lambda report: True, timeout_s=30)
+        client.put_goal(GRASP_POSE)
+        settled = _report_when(client, lambda report: report.state == "settled", timeout_s=40)
+        assert settled.mass_kg == pytest.approx(0.25, rel=0.02)
+        assert all(count == 0 for count in supervisor.restart_counts.values()), supervisor.restart_counts
+
+
+def _report_when(client: StackClient, done: Callable[[MassReport], bool], timeout_s: float) -> MassReport:
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        try:
+            last = client.query_mass(timeout_s=1.0)
+        except StackUnavailableError:
+            continue
+        if done(last):
+            return last
+        time.sleep(0.25)
+    raise AssertionError(f"no report satisfied the condition within {timeout_s} s; last: {last}")
