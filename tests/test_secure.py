@@ -150,6 +150,38 @@ def test_only_a_certificate_and_the_right_password_together_connect(router: int,
         pass
 
 
+def test_unauthorized_sessions_cannot_command_torques_or_spoof_joint_states(router: int, secrets: Path) -> None:
+    """Authenticated is not authorized: and a certificate with another identity's password is nobody."""
+    received: dict[str, list[bytes]] = {KEYS.torque_command: [], KEYS.joint_state: []}
+    attackers = {
+        "planner": ("planner", "planner"), INTRUDER: (INTRUDER, INTRUDER),
+        "planner certificate, controller password": ("planner", "controller"),
+        "controller certificate, planner password": ("controller", "planner"),
+        "gateway certificate, estimator password": ("gateway", "estimator"),
+    }
+    with contextlib.ExitStack() as stack:
+        def connect(cert: str, user: str) -> zenoh.Session:
+            return stack.enter_context(open_session(client_settings(router, secrets, cert, user)))
+
+        gateway, estimator = connect("gateway", "gateway"), connect("estimator", "estimator")
+        for key, session in ((KEYS.torque_command, gateway), (KEYS.joint_state, estimator)):
+            session.declare_subscriber(key, lambda sample, key=key: received[key].append(sample.payload.to_bytes()))
+        sessions = {name: connect(*identity) for name, identity in attackers.items()}
+        time.sleep(SETTLE_S)
+        for name, session in sessions.items():
+            for key in received:
+                session.put(key, f"{name} put".encode())
+                session.declare_publisher(key).put(f"{name} publisher".encode())
+        time.sleep(SETTLE_S)
+        assert received == {KEYS.torque_command: [], KEYS.joint_state: []}
+        connect("controller", "controller").declare_publisher(KEYS.torque_command).put(b"controller")
+        connect("gateway", "gateway").declare_publisher(KEYS.joint_state).put(b"gateway")
+        deadline = time.monotonic() + 5
+        while not all(received.values()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    assert received == {KEYS.torque_command: [b"controller"], KEYS.joint_state: [b"gateway"]}
+
+
 # ------------------------------------------------------------------------------------------------
 # Access control: the matrix
 
@@ -345,16 +377,31 @@ def run_matrix(port: int, secrets: Path) -> list[Check]:
         return checks
 
 
+def matrix_table(checks: list[Check]) -> str:
+    """One row per (action, key), one column per identity: allowed/denied as observed, flagged when not expected."""
+    rows: dict[tuple[str, str], dict[str, Check]] = defaultdict(dict)
+    for check in checks:
+        rows[(check.action, check.key)][check.identity] = check
+
+    def cell(check: Check | None) -> str:
+        if check is None:
+            return ""
+        observed = "allowed" if check.observed else "denied"
+        return observed if check.observed == check.expected else f"**{observed}, expected {not check.observed}**"
+
+    lines = ["| action | key | " + " | ".join(IDENTITIES) + " |", "|---|---|" + "---|" * len(IDENTITIES)]
+    for (action, key), by_identity in rows.items():
+        lines.append(f"| {action} | `{key}` | " + " | ".join(cell(by_identity.get(i)) for i in IDENTITIES) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def test_acl_matrix(router: int, secrets: Path) -> None:
     checks = run_matrix(router, secrets)
-    table = "\n".join([
-        "| identity | action | key | expected | observed | |", "|---|---|---|---|---|---|",
-        *(check.row() for check in checks),
-    ])
     out = Path(os.environ.get("ARMSCALE_ACL_MATRIX", secrets.parent / "acl_matrix.md"))
-    out.write_text(table + "\n")
+    out.write_text(matrix_table(checks))
     wrong = [check.row() for check in checks if check.expected != check.observed]
-    assert not wrong, "\n".join(["ACL matrix mismatches (see " + str(out) + "):", *wrong])
+    assert not wrong, "\n".join([f"ACL matrix mismatches (table in {out}):", *wrong])
+    assert len(checks) > 150, "the matrix covers every identity, action and key"
 
 
 # ------------------------------------------------------------------------------------------------
