@@ -151,7 +151,10 @@ class DeploymentConfig(BaseModel):
     @model_validator(mode="after")
     def _service_credentials(self) -> DeploymentConfig:
         """Credential paths with {service} name a file per service: each of this machine's must exist."""
-        for service in self.supervisor.services:
+        identities = list(self.supervisor.services)
+        if identities and not self.supervisor.router_listen:
+            identities.append("supervisor")  # it watches their heartbeats over a session of its own
+        for service in identities:
             try:
                 self.zenoh.for_service(service)
             except ValidationError as e:

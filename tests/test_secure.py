@@ -528,26 +528,32 @@ def test_a_service_placeholder_left_or_a_missing_password_is_a_clear_error(secre
 # The hardened stack end to end
 
 
-def test_hardened_stack_answers_the_planner_and_moves_on_its_goal(repo_with_secrets: Path) -> None:
-    """main.toml with all four services and a local endpoint: the services run under their own identities."""
-    port = free_port()
-    endpoint = f"tls/127.0.0.1:{port}"
-    data = tomllib.loads((SECURE_DIR / "main.toml").read_text())
+def _shipped(name: str, endpoint: str) -> DeploymentConfig:
+    """A file of deploy/secure/ with its endpoints (and the router's, if any) moved to ``endpoint``."""
+    data = tomllib.loads((SECURE_DIR / name).read_text())
     data["zenoh"]["connect"] = [endpoint]
-    data["supervisor"] |= {"router_listen": [endpoint], "services": list(SERVICES)}
+    if data["supervisor"]["router_listen"]:
+        data["supervisor"]["router_listen"] = [endpoint]
     data["gateway"] = {"mode": "lockstep", "initial_payload_kg": 0.25}
-    config = DeploymentConfig.model_validate(data)
-    planner_data = tomllib.loads((SECURE_DIR / "planner.toml").read_text())
-    planner_data["zenoh"]["connect"] = [endpoint]
-    planner = DeploymentConfig.model_validate(planner_data)
-    with Supervisor(config) as supervisor, open_session(planner.zenoh) as session:
+    return DeploymentConfig.model_validate(data)
+
+
+def test_hardened_two_machines_answer_the_planner_and_move_on_its_goal(repo_with_secrets: Path) -> None:
+    """main.toml and arm.toml as shipped, on loopback: every process runs under its own identity."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    main, arm, planner = (_shipped(name, endpoint) for name in ("main.toml", "arm.toml", "planner.toml"))
+    assert set(main.supervisor.services) | set(arm.supervisor.services) == set(SERVICES)
+    with Supervisor(main) as main_supervisor, Supervisor(arm) as arm_supervisor, \
+            open_session(planner.zenoh) as session:
         client = StackClient(session, ROBOT)
         # The planner may not list the services (liveliness): its first answered query says they are up.
         _report_when(client, lambda report: True, timeout_s=30)
         client.put_goal(GRASP_POSE)
         settled = _report_when(client, lambda report: report.state == "settled", timeout_s=40)
         assert settled.mass_kg == pytest.approx(0.25, rel=0.02)
-        assert all(count == 0 for count in supervisor.restart_counts.values()), supervisor.restart_counts
+        # Heartbeats get through on both machines: no service was taken for stalled and restarted.
+        for supervisor in (main_supervisor, arm_supervisor):
+            assert all(count == 0 for count in supervisor.restart_counts.values()), supervisor.restart_counts
 
 
 def _report_when(client: StackClient, done: Callable[[MassReport], bool], timeout_s: float) -> MassReport:
