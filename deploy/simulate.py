@@ -224,6 +224,7 @@ def _wire_estimate(tick: EstimatorTick, seq: int, method: str) -> MassEstimate:
         stamp=tick.stamp_s, seq=seq, mass_kg=tick.mass_kg, std_kg=tick.std_kg if math.isfinite(tick.std_kg) else None,
         reason=tick.reason, method=method, payload_changes=tick.payload_changes,
         change_from_kg=None if change is None else change[0], change_to_kg=None if change is None else change[1],
+        **tick.wire_com(),
     )
 
 

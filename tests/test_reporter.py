@@ -96,3 +96,17 @@ def test_catalog_probabilities_follow_bayes_with_two_objects():
     tie = peak * math.exp(-12.5)
     assert midway.name == UNKNOWN
     assert midway.probability == pytest.approx(0.5 / (2 * tie + 0.5), rel=1e-3)
+
+
+def test_the_report_carries_the_com_of_the_mass_it_reports():
+    reporter = Reporter("justina", ReporterConfig(settle_window_s=0.5))
+    settled_com, std = [0.105, 0.0, 0.002], [0.004, 0.001, 0.001]
+    k = _feed(reporter, 0, 150, 0.25, "still", com_offset_m=settled_com, com_std_m=std)
+    report = reporter.report(k * H)
+    assert report.state == "settled" and report.com_offset_m == settled_com and report.com_std_m == std
+    # In motion the report keeps the settled mass, and the CoM that was fitted with it.
+    k = _feed(reporter, k, 10, 0.27, "moving", com_offset_m=[0.2, 0.0, 0.0], com_std_m=std)
+    moving = reporter.report(k * H)
+    assert moving.from_settled and moving.com_offset_m == settled_com
+    k = _feed(reporter, k, 5, None, "settling", std=None)
+    assert reporter.report(k * H).com_offset_m is None

@@ -59,8 +59,11 @@ from services.estimator.tare import TareCorrection, TareData, TareRecorder
 from shared.payload import Payload
 from shared.robot_model import RobotModel
 
-COM_TRUSTED_STD_M = 0.01
-"""The fitted CoM replaces the assumed grasp point once every component's σ is below this, m."""
+COM_TRUSTED_STD_M = 0.03
+"""The mass fit takes the fitted CoM instead of the assumed grasp point once every component's σ is below
+this, m. Measured on Justina: with a CoM fitted from the 0.25 s at home and nothing else (a tared arm, whose
+CoM fit takes rest samples only) the mass blocks jump and fake a payload change; a 1 cm gate comes so late
+(1.2 s after the stop, object 3 cm off) that the mass reads the lever's error until then."""
 Method = Literal["lsq", "smo", "paper", "momentum"]
 METHODS: tuple[str, ...] = ("lsq", "smo", "paper", "momentum")
 Estimate = tuple[np.ndarray, float | None, float, str]
@@ -108,7 +111,7 @@ class EstimatorConfig(BaseModel):
         default=10.0, gt=0, lt=250, description="momentum: observer gain K_O, 1/s (K_O·h must stay below 1)."
     )
     estimate_com: bool = Field(
-        default=False,
+        default=True,
         description="lsq: fit the payload's CoM with its mass, θ = (m, m·c), rather than assume the grasp point.",
     )
     lsq_cutoff_hz: float = Field(default=2.0, gt=0, le=100, description="lsq: Butterworth cutoff on the residual, Hz.")
@@ -172,6 +175,14 @@ class EstimatorTick:
     com_offset_m: np.ndarray | None = None
     com_std_m: np.ndarray | None = None
 
+    def wire_com(self) -> dict[str, list[float] | None]:
+        """MassEstimate's com_offset_m and com_std_m: None where not (yet) finite."""
+        com, std = self.com_offset_m, self.com_std_m
+        if com is None or not np.all(np.isfinite(com)):
+            return {"com_offset_m": None, "com_std_m": None}
+        finite_std = std is not None and bool(np.all(np.isfinite(std)))
+        return {"com_offset_m": com.tolist(), "com_std_m": std.tolist() if finite_std and std is not None else None}
+
 
 class MassEstimator:
     """SMO + EKF + mass, driven by joint samples.
@@ -220,13 +231,17 @@ class MassEstimator:
         self.velocity_filter = WindowedSlope(window, sample_period_s, n)
         self.velocity = np.zeros(n)
         self._window_centre: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=window // 2 + 1)
-        self.rls = RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s)
-        # The CoM from rest samples only (in motion the payload's inertia is modelled at the assumed
-        # grasp point); the mass fit then takes its regressor at the fitted CoM.
+        # The CoM from every sample since the grasp, in motion too, without forgetting: at one pose its
+        # component along gravity moves no joint, so it is the orientations the grasp frame passes
+        # through that pin it down (from rest samples alone, at the start and goal poses, Justina's
+        # CoM errs by up to 3.5 cm over seeds; with the way between, by a few mm), and a held
+        # object's CoM does not change until a release or grasp, which resets the fit. The mass fit
+        # evaluates its sums at the fitted CoM.
         self.com_rls = (
-            RecursivePayloadLeastSquares(sample_period_s, config.lsq_memory_s, grasp.offset)
+            RecursivePayloadLeastSquares(sample_period_s, math.inf, grasp.offset)
             if config.estimate_com and config.method == "lsq" else None
         )
+        self.rls = RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s, columns=4 if self.com_rls else 1)
         self.change_detector = PayloadChangeDetector(config.change_min_kg, config.change_sigmas)
         self.payload_changes = 0
         self.last_change_kg: tuple[float, float] | None = None
@@ -372,14 +387,21 @@ class MassEstimator:
         if self.velocity_filter.count < self.velocity_filter.weights.size:
             return tau_o, None, math.inf, "settling"
         self._record_tare(q_centre, tau_o)
-        com = self.grasp.offset
-        if self.com_rls is not None:
-            if self._still:
-                self.com_rls.update(tau_o, np.column_stack([inertial + wrench[:, 0], wrench[:, 1:]]))
+        if self.com_rls is None:
+            self._least_squares_step(tau_o, inertial + wrench[:, 0] + wrench[:, 1:] @ self.grasp.offset)
+        else:
+            # (m, m·c), the payload's inertia per kilogram taken at the assumed grasp point: a CoM a few
+            # centimetres off changes the inertial torque by a few percent of a term that is itself a
+            # few percent of the weight at this arm's speeds.
+            regressor = np.column_stack([inertial + wrench[:, 0], wrench[:, 1:]])
+            # A tare corrects the model at the rest poses it was taken at, not along the way (it does not
+            # hold the link inertias' error): with one, the CoM is fitted from rest samples only.
+            if self._still or self.tare is None:
+                self.com_rls.update(tau_o, regressor)
             fitted, std = self.com_rls.com()
             if np.all(np.isfinite(std)) and np.all(std < COM_TRUSTED_STD_M):
-                com = fitted
-        self._least_squares_step(tau_o, inertial + wrench @ np.concatenate([[1.0], com]))
+                self.rls.set_direction(np.concatenate([[1.0], fitted]))
+            self._least_squares_step(tau_o, regressor)
         if self.rls.mean_regressor_norm < self.min_regressor:
             return tau_o, None, math.inf, "ill_conditioned"
         if self.rls.count < self.config.lsq_min_samples:

@@ -12,11 +12,15 @@ m·y(q) with y = J_cᵀ g, the gravity regressor.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from shared.robot_model import RobotModel
+
+MAX_BLOCKS = 10_000
+"""Most blocks a least squares keeps for its σ (an hour of 0.25 s blocks without forgetting)."""
 
 
 @dataclass(frozen=True)
@@ -169,6 +173,11 @@ class RecursiveMassLeastSquares:
     Forgetting with time constant ``memory_s`` lets early samples (taken while the arm was still
     settling) fade instead of biasing the answer for ever.
 
+    With ``columns`` k > 1 the regressor is y = Φ·w, Φ (n, k) given per sample and w (k,) set by
+    :meth:`set_direction` (the payload's (1, c) for a CoM c fitted alongside). The sums ΣΦᵀΦ and
+    ΣΦᵀτ are kept rather than Σyᵀy and Σyᵀτ, so m = wᵀΣΦᵀτ / wᵀΣΦᵀΦw is the least squares over
+    the whole memory at the newest w, as though every sample had been taken with it.
+
     The standard deviation comes from batch means: the same least squares over consecutive blocks
     of ``block_s``, whose spread, weighted like the samples and divided by the effective number of
     blocks in memory, is the variance of the estimate. Per-sample formulas do not work here: the
@@ -177,68 +186,96 @@ class RecursiveMassLeastSquares:
     formula claims a σ ten times too small; an AR(1) correction one ten times too large.
     """
 
-    def __init__(self, sample_period_s: float, memory_s: float, block_s: float = 0.25) -> None:
+    def __init__(self, sample_period_s: float, memory_s: float, block_s: float = 0.25, columns: int = 1) -> None:
         self.forget = math.exp(-sample_period_s / memory_s)
         self.block_samples = max(1, round(block_s / sample_period_s))
         self.block_forget = self.forget**self.block_samples
+        # Blocks older than this weigh under 1e-6 of the newest and are dropped.
+        self.max_blocks = min(math.ceil(memory_s * math.log(1e6) / block_s) + 1, MAX_BLOCKS)
+        self.direction = np.zeros(columns)
+        self.direction[0] = 1.0
         self.reset()
 
     def reset(self) -> None:
+        k = self.direction.size
         self.count = 0
-        self._syy = 0.0
-        self._sy_tau = 0.0
+        self._A = np.zeros((k, k))
+        self._b = np.zeros(k)
         self._samples = 0.0
-        self._block_yy = 0.0
-        self._block_y_tau = 0.0
-        self._blocks = 0
-        self._bw = 0.0
-        self._bw2 = 0.0
-        self._bwm = 0.0
-        self._bwm2 = 0.0
+        self._block_A = np.zeros((k, k))
+        self._block_b = np.zeros(k)
+        self._blocks: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.max_blocks)
+        self._block_stats: tuple[float, float, float, float] | None = None
+
+    def set_direction(self, direction: np.ndarray) -> None:
+        """w (k,): the regressor from now on, and retroactively for the sums in memory, is Φ·w."""
+        self.direction = np.asarray(direction, dtype=float)
+        self._block_stats = None
+
+    def _yy(self, A: np.ndarray) -> float:
+        w = self.direction
+        return float(w @ A @ w)
 
     @property
     def mass_kg(self) -> float:
-        return self._sy_tau / self._syy if self._syy > 0 else math.nan
+        yy = self._yy(self._A)
+        return float(self.direction @ self._b) / yy if yy > 0 else math.nan
 
     @property
     def mean_regressor_norm(self) -> float:
         """RMS of ‖y‖ over the weighted samples: how well the data pins the mass down, N·m/kg."""
-        return math.sqrt(self._syy / self._samples) if self._samples > 0 else 0.0
+        return math.sqrt(max(self._yy(self._A), 0.0) / self._samples) if self._samples > 0 else 0.0
 
     def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> float | None:
-        """Add one sample; returns the mass of the block this sample completed, if it completed one."""
+        """Add one sample, y (n,) or Φ (n, k); returns the mass of the block it completed, if it completed one."""
         lam = self.forget
-        yy = float(regressor @ regressor)
-        y_tau = float(regressor @ tau_o)
+        phi = regressor.reshape(tau_o.size, -1)
+        gram = phi.T @ phi
+        moment = phi.T @ tau_o
         self._samples = lam * self._samples + 1.0
-        self._syy = lam * self._syy + yy
-        self._sy_tau = lam * self._sy_tau + y_tau
-        self._block_yy += yy
-        self._block_y_tau += y_tau
+        self._A = lam * self._A + gram
+        self._b = lam * self._b + moment
+        self._block_A += gram
+        self._block_b += moment
         self.count += 1
-        if self.count % self.block_samples != 0 or self._block_yy <= 0:
+        block_yy = self._yy(self._block_A)
+        if self.count % self.block_samples != 0 or block_yy <= 0:
             return None
-        lam_b = self.block_forget
-        block_mass = self._block_y_tau / self._block_yy
-        self._bw = lam_b * self._bw + self._block_yy
-        self._bw2 = lam_b * lam_b * self._bw2 + self._block_yy**2
-        self._bwm = lam_b * self._bwm + self._block_yy * block_mass
-        self._bwm2 = lam_b * self._bwm2 + self._block_yy * block_mass**2
-        self._blocks += 1
-        self._block_yy = self._block_y_tau = 0.0
+        block_mass = float(self.direction @ self._block_b) / block_yy
+        self._blocks.append((self._block_A.copy(), self._block_b.copy()))
+        self._block_stats = None
+        self._block_A[:] = 0.0
+        self._block_b[:] = 0.0
         return block_mass
+
+    def _stats(self) -> tuple[float, float, float, float]:
+        """Σλᵃw_b, Σλ²ᵃw_b², Σλᵃw_b·m_b, Σλᵃw_b·m_b² over the blocks (age a, weight w_b = the block's yᵀy)."""
+        if self._block_stats is None:
+            if not self._blocks:
+                self._block_stats = (0.0, 0.0, 0.0, 0.0)
+            else:
+                w = self.direction
+                yy = np.einsum("i,bij,j->b", w, np.stack([A for A, _ in self._blocks]), w)
+                masses = np.stack([b for _, b in self._blocks]) @ w / yy
+                weights = yy * self.block_forget ** np.arange(len(self._blocks) - 1, -1, -1)
+                decay2 = self.block_forget ** (2 * np.arange(len(self._blocks) - 1, -1, -1))
+                self._block_stats = (float(weights.sum()), float((decay2 * yy**2).sum()),
+                                     float((weights * masses).sum()), float((weights * masses**2).sum()))
+        return self._block_stats
 
     @property
     def block_std_kg(self) -> float:
         """Spread of the block masses in memory (one block's σ, not the estimate's), kg; inf with < 3 blocks."""
-        if self._blocks < 3 or self._bw <= 0:
+        bw, _, bwm, bwm2 = self._stats()
+        if len(self._blocks) < 3 or bw <= 0:
             return math.inf
-        mean = self._bwm / self._bw
-        return math.sqrt(max(self._bwm2 / self._bw - mean**2, 0.0))
+        mean = bwm / bw
+        return math.sqrt(max(bwm2 / bw - mean**2, 0.0))
 
     @property
     def std_kg(self) -> float:
-        effective_blocks = self._bw**2 / self._bw2 if self._bw2 > 0 else 0.0
+        bw, bw2, _, _ = self._stats()
+        effective_blocks = bw**2 / bw2 if bw2 > 0 else 0.0
         return self.block_std_kg / math.sqrt(max(effective_blocks - 1.0, 1.0))
 
 

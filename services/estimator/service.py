@@ -93,6 +93,7 @@ class EstimatorService:
                     method=self.config.estimator.method, payload_changes=tick.payload_changes,
                     change_from_kg=None if tick.last_change_kg is None else tick.last_change_kg[0],
                     change_to_kg=None if tick.last_change_kg is None else tick.last_change_kg[1],
+                    **tick.wire_com(),
                 )))
         finally:
             self.log.info("stopping: %d resets, %d rejected, %d dropped", self.resets, self.rejects.total,

@@ -41,6 +41,8 @@ class _Settled:
     std_kg: float | None
     stamp: float
     wall_time: float
+    com_offset_m: list[float] | None = None
+    com_std_m: list[float] | None = None
 
 
 class Reporter:
@@ -140,7 +142,8 @@ class Reporter:
         stable = span >= 0.98 * self.config.settle_window_s and all(abs(m - mean) <= 2 * sigma for m in masses)
         if not stable:
             return "estimating"
-        self._settled = _Settled(estimate.mass_kg, estimate.std_kg, estimate.stamp, wall_time)
+        self._settled = _Settled(estimate.mass_kg, estimate.std_kg, estimate.stamp, wall_time,
+                                 estimate.com_offset_m, estimate.com_std_m)
         self._settled_stale = False
         if abs(estimate.mass_kg) <= max(self.config.no_object_kg, 3 * sigma):
             return "no_object"
@@ -158,9 +161,12 @@ class Reporter:
         use_settled = settled is not None and state in ("moving", "settled", "no_object", "invalid")
         if use_settled and settled is not None:
             mass, std = settled.mass_kg, settled.std_kg
+            com, com_std = settled.com_offset_m, settled.com_std_m
         else:
             mass = latest.mass_kg if latest is not None else None
             std = latest.std_kg if latest is not None else None
+            com = latest.com_offset_m if latest is not None and mass is not None else None
+            com_std = latest.com_std_m if latest is not None and mass is not None else None
         match = None
         if mass is not None and state in ("settled", "estimating", "moving", "invalid"):
             match = best_match(mass, std if std is not None else math.inf, self.config.catalog,
@@ -178,5 +184,7 @@ class Reporter:
             last_settled_kg=settled.mass_kg if settled is not None else None,
             settled_age_s=round(max(wall_time - settled.wall_time, 0.0), 3) if settled is not None else None,
             stale=self._settled_stale,
+            com_offset_m=com,
+            com_std_m=com_std,
             estimate_reason=latest.reason if latest is not None else "none",
         )

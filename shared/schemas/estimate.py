@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from pydantic import Field, field_validator
 
 from shared.schemas.base import WireMessage, check_joint_count, joint_field
+
+Coordinate = Annotated[float, Field(ge=-10, le=10)]
+"""A position in the grasp frame, m."""
+Deviation = Annotated[float, Field(ge=0, le=10)]
+"""A position's standard deviation, m."""
 
 
 class StateEstimate(WireMessage):
@@ -38,3 +45,10 @@ class MassEstimate(WireMessage):
     payload_changes: int = Field(default=0, ge=0, description="Grasps and releases detected since it started.")
     change_from_kg: float | None = Field(default=None, ge=-100, le=100, description="Mass before the latest one, kg.")
     change_to_kg: float | None = Field(default=None, ge=-100, le=100, description="Mass after the latest one, kg.")
+    com_offset_m: list[Coordinate] | None = Field(
+        default=None, min_length=3, max_length=3,
+        description="Fitted object CoM in the grasp frame, m (lsq with estimate_com); null when not fitted.",
+    )
+    com_std_m: list[Deviation] | None = Field(
+        default=None, min_length=3, max_length=3, description="Standard deviation of each com_offset_m component, m."
+    )

@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from shared.schemas.base import WireMessage
+from shared.schemas.estimate import Coordinate, Deviation
 
 ReportState = Literal["settled", "estimating", "moving", "no_object", "invalid"]
 
@@ -36,6 +37,13 @@ class MassReport(WireMessage):
         default=False,
         description="True when last_settled_kg predates an estimator outage (silent, stalled or restarted) and "
         "has not been confirmed since: the object may have changed while nobody was looking.",
+    )
+    com_offset_m: list[Coordinate] | None = Field(
+        default=None, min_length=3, max_length=3,
+        description="The object's CoM in the grasp frame that goes with mass_kg (fitted with it), m; null if none.",
+    )
+    com_std_m: list[Deviation] | None = Field(
+        default=None, min_length=3, max_length=3, description="Standard deviation of each com_offset_m component, m."
     )
     estimate_reason: str = Field(max_length=32, description="reason of the newest estimate/mass behind it.")
     catalog_match: str | None = Field(
