@@ -191,13 +191,13 @@ def size_caps(keys: Keys) -> dict[str, int]:
         keys.joint_state: 1024,             # 7 joints, 120-character safe_reason: 322 B
         keys.torque_command: 512,           # 116 B
         keys.estimate_state: 512,           # 186 B
-        keys.estimate_mass: 512,            # 201 B
-        keys.mass: 1024,                    # put and reply: about 350 B
+        keys.estimate_mass: 1024,           # 280 B with the CoM and its σ
+        keys.mass: 2048,                    # put and reply: 473 B
         keys.event: 512,                    # 150 B
         keys.goal: 256,                     # 70 B
         keys.sim_payload: 256,              # 60 B
         keys.tare: 16384,                   # the reply, with a 4096-character path: 4.8 KiB
-        keys.heartbeat("*"): 1024,          # 200-character detail: 312 B
+        keys.heartbeat("*"): 1024,          # 200-character detail: 335 B
         # Every other key: nothing larger than the codec would ever accept crosses the router.
         "**": MAX_MESSAGE_BYTES,
     }

@@ -27,6 +27,7 @@ from deploy.client import SERVICES, StackClient, StackUnavailableError
 from deploy.config import ConfigError, DeploymentConfig, load_config
 from deploy.supervisor import Supervisor
 from shared.keys import Keys
+from shared.schemas.base import WireMessage
 from shared.schemas.codec import MAX_MESSAGE_BYTES, encode
 from shared.schemas.command import TorqueCommand
 from shared.schemas.estimate import MassEstimate, StateEstimate
@@ -408,34 +409,33 @@ def test_acl_matrix(router: int, secrets: Path) -> None:
 # Message size caps
 
 
-def _largest_legitimate_messages(joints: int) -> dict[str, bytes]:
-    """The largest message each key carries: longest strings the schemas allow, every optional field set."""
+def _largest_legitimate_messages(joints: int) -> dict[str, list[WireMessage]]:
+    """The largest messages each key carries: longest strings the schemas allow, every optional field set."""
     values = [-123.456789012345] * joints  # float64 on the wire, whatever the value
     big = 2**62
     return {
-        KEYS.joint_state: encode(JointState(stamp=1e9, seq=big, q=values, tau=values, safe_state="torque_off",
-                                            safe_reason="x" * 120)),
-        KEYS.torque_command: encode(TorqueCommand(answers_stamp=1e9, answers_seq=big, tau=values)),
-        KEYS.estimate_state: encode(StateEstimate(stamp=1e9, seq=big, q=values, v=values, payload_mass_kg=99.5)),
-        KEYS.estimate_mass: encode(MassEstimate(stamp=1e9, seq=big, mass_kg=99.5, std_kg=99.5, reason="x" * 32,
-                                                method="x" * 16, payload_changes=big, change_from_kg=99.5,
-                                                change_to_kg=99.5)),
-        KEYS.mass: encode(MassReport(robot="x" * 64, stamp=1e9, state="estimating", mass_kg=99.5, std_kg=99.5,
-                                     from_settled=True, settled_stamp=1e9, last_settled_kg=99.5, settled_age_s=1e8,
-                                     stale=True, estimate_reason="x" * 32, catalog_match="x" * 64,
-                                     catalog_probability=0.5)),
-        KEYS.event: encode(PayloadEvent(robot="x" * 64, stamp=1e9, kind="change", mass_before_kg=99.5,
-                                        mass_after_kg=99.5)),
-        KEYS.goal: encode(Goal(q=values)),
-        KEYS.sim_payload: encode(SimPayload(mass_kg=99.5, com_offset=[1.5, 1.5, 1.5])),
-        KEYS.tare: max(
-            encode(TareRequest(duration_s=59.5)),
-            encode(TareResult(robot="x" * 64, ok=False, error="x" * 512, samples=big, rms_residual_nm=1.5,
-                              rms_after_nm=1.5, path="x" * 4096)),
-            key=len,
-        ),
-        KEYS.heartbeat("*"): encode(Heartbeat(service="x" * 32, pid=2**31 - 1, seq=big, period_s=59.5,
-                                              loop_rate_hz=1e6, health="safe_state", detail="x" * 200)),
+        KEYS.joint_state: [JointState(stamp=1e9, seq=big, q=values, tau=values, safe_state="torque_off",
+                                      safe_reason="x" * 120)],
+        KEYS.torque_command: [TorqueCommand(answers_stamp=1e9, answers_seq=big, tau=values)],
+        KEYS.estimate_state: [StateEstimate(stamp=1e9, seq=big, q=values, v=values, payload_mass_kg=99.5)],
+        KEYS.estimate_mass: [MassEstimate(stamp=1e9, seq=big, mass_kg=99.5, std_kg=99.5, reason="x" * 32,
+                                          method="x" * 16, payload_changes=big, change_from_kg=99.5,
+                                          change_to_kg=99.5, com_offset_m=[-0.5] * 3, com_std_m=[0.5] * 3)],
+        KEYS.mass: [MassReport(robot="x" * 64, stamp=1e9, state="estimating", mass_kg=99.5, std_kg=99.5,
+                               from_settled=True, settled_stamp=1e9, last_settled_kg=99.5, settled_age_s=1e8,
+                               stale=True, estimate_reason="x" * 32, catalog_match="x" * 64,
+                               catalog_probability=0.5, com_offset_m=[-0.5] * 3, com_std_m=[0.5] * 3)],
+        KEYS.event: [PayloadEvent(robot="x" * 64, stamp=1e9, kind="change", mass_before_kg=99.5,
+                                  mass_after_kg=99.5)],
+        KEYS.goal: [Goal(q=values)],
+        KEYS.sim_payload: [SimPayload(mass_kg=99.5, com_offset=[1.5, 1.5, 1.5])],
+        KEYS.tare: [  # the query's payload and the reply
+            TareRequest(duration_s=59.5),
+            TareResult(robot="x" * 64, ok=False, error="x" * 512, samples=big, rms_residual_nm=1.5,
+                       rms_after_nm=1.5, path="x" * 4096),
+        ],
+        KEYS.heartbeat("*"): [Heartbeat(service="x" * 32, pid=2**31 - 1, seq=big, period_s=59.5,
+                                        loop_rate_hz=1e6, health="safe_state", detail="x" * 200)],
     }
 
 
@@ -446,8 +446,13 @@ def test_size_caps_leave_twice_the_largest_legitimate_message():
     caps = size_caps(KEYS)
     largest = _largest_legitimate_messages(joints)
     assert set(caps) == {*largest, "**"}, "every key the stack uses has a cap of its own"
-    for key, message in largest.items():
-        assert 2 * len(message) <= caps[key] <= MAX_MESSAGE_BYTES, f"{key}: {len(message)} B against {caps[key]} B"
+    for key, messages in largest.items():
+        for message in messages:
+            # A field added to a schema must be set here too, or its bytes would go unmeasured.
+            unset = set(type(message).model_fields) - message.model_fields_set - {"v"}
+            assert not unset, f"{type(message).__name__}: set {sorted(unset)} in the largest message"
+            size = len(encode(message))
+            assert 2 * size <= caps[key] <= MAX_MESSAGE_BYTES, f"{key}: {size} B against a cap of {caps[key]} B"
     assert caps["**"] == MAX_MESSAGE_BYTES
 
 
