@@ -24,6 +24,9 @@ CASES = {
     "justina_paper": {"estimator": {"method": "paper"}},
     "justina_under": {"param_error": -0.2},
     "justina_over": {"param_error": 0.2},
+    # 3 cm off the grip centre, along the grasp frame's x (the fingers) and z.
+    "justina_com_x": {"com_offset": (0.105, 0.0, 0.0)},
+    "justina_com_z": {"com_offset": (0.075, 0.0, 0.03)},
 }
 
 
@@ -41,6 +44,14 @@ def test_default_method_meets_the_goals(summaries, case):
     assert s["stop_time_s"] is not None
     assert s["settle_time_s"] is not None and s["settle_time_s"] <= 1.0
     assert s["overshoot_pct"] <= 10.0
+
+
+@pytest.mark.parametrize("case", ["justina_com_x", "justina_com_z"])
+def test_an_object_off_centre_is_weighed_and_located(summaries, case):
+    s = summaries[case]
+    assert abs(s["error_pct"]) <= 1.0
+    assert s["com_error_m"] <= 0.01
+    assert s["settle_time_s"] is not None and s["settle_time_s"] <= 1.0
 
 
 def test_paper_method_reproduces_the_paper(summaries):
@@ -209,3 +220,15 @@ def test_an_arm_never_seen_with_1_kg_and_no_hand_set_gains(tmp_path):
     s = _summary({"urdf": urdf, "base_frame": "base", "tip_frame": "tool", "mass_kg": 1.0, "duration_s": 10.0})
     assert s["robot"] == "small_arm"
     assert abs(s["error_pct"]) <= 3.0
+
+
+def test_a_panda_like_arm_weighs_1_kg_with_no_hand_set_gains():
+    from pathlib import Path
+
+    # Our own 7-DoF model shaped like a Franka Panda (tests/data/panda_like.urdf says from what).
+    urdf = Path(__file__).parent / "data" / "panda_like.urdf"
+    s = _summary({"urdf": urdf, "base_frame": "panda_link0", "tip_frame": "panda_tcp", "mass_kg": 1.0,
+                  "duration_s": 10.0})
+    assert s["robot"] == "panda_like"
+    assert abs(s["error_pct"]) <= 3.0
+    assert s["payload_changes_detected"] == 0

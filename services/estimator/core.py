@@ -58,6 +58,7 @@ from services.estimator.smo import SMOConfig, SuperTwistingObserver
 from services.estimator.tare import TareCorrection, TareData, TareRecorder
 from shared.payload import Payload
 from shared.robot_model import RobotModel
+from shared.schemas.estimate import COM_LIMIT_M
 
 COM_TRUSTED_STD_M = 0.03
 """The mass fit takes the fitted CoM instead of the assumed grasp point once every component's σ is below
@@ -176,12 +177,13 @@ class EstimatorTick:
     com_std_m: np.ndarray | None = None
 
     def wire_com(self) -> dict[str, list[float] | None]:
-        """MassEstimate's com_offset_m and com_std_m: None where not (yet) finite."""
+        """MassEstimate's com_offset_m and com_std_m: None while not finite or beyond COM_LIMIT_M (a fit of an
+        almost empty gripper, or of a fraction of a second's data)."""
         com, std = self.com_offset_m, self.com_std_m
-        if com is None or not np.all(np.isfinite(com)):
+        if com is None or not np.all(np.abs(com) <= COM_LIMIT_M):
             return {"com_offset_m": None, "com_std_m": None}
-        finite_std = std is not None and bool(np.all(np.isfinite(std)))
-        return {"com_offset_m": com.tolist(), "com_std_m": std.tolist() if finite_std and std is not None else None}
+        known_std = std is not None and bool(np.all(std <= COM_LIMIT_M))
+        return {"com_offset_m": com.tolist(), "com_std_m": std.tolist() if known_std and std is not None else None}
 
 
 class MassEstimator:

@@ -8,9 +8,11 @@ from pydantic import Field, field_validator
 
 from shared.schemas.base import WireMessage, check_joint_count, joint_field
 
-Coordinate = Annotated[float, Field(ge=-10, le=10)]
+COM_LIMIT_M = 10.0
+"""Bound of a CoM coordinate and of its σ on the wire, m: beyond it a fit says nothing about the object."""
+Coordinate = Annotated[float, Field(ge=-COM_LIMIT_M, le=COM_LIMIT_M)]
 """A position in the grasp frame, m."""
-Deviation = Annotated[float, Field(ge=0, le=10)]
+Deviation = Annotated[float, Field(ge=0, le=COM_LIMIT_M)]
 """A position's standard deviation, m."""
 
 
