@@ -546,13 +546,16 @@ def _shipped(name: str, endpoint: str) -> DeploymentConfig:
 def test_hardened_two_machines_answer_the_planner_and_move_on_its_goal(repo_with_secrets: Path) -> None:
     """main.toml and arm.toml as shipped, on loopback: every process runs under its own identity."""
     endpoint = f"tls/127.0.0.1:{free_port()}"
-    main, arm, planner = (_shipped(name, endpoint) for name in ("main.toml", "arm.toml", "planner.toml"))
+    main, arm, planner, operator = (
+        _shipped(f"{name}.toml", endpoint) for name in ("main", "arm", "planner", "operator")
+    )
     assert set(main.supervisor.services) | set(arm.supervisor.services) == set(SERVICES)
     with Supervisor(main) as main_supervisor, Supervisor(arm) as arm_supervisor, \
-            open_session(planner.zenoh) as session:
-        client = StackClient(session, ROBOT)
-        # The planner may not list the services (liveliness): its first answered query says they are up.
-        _report_when(client, lambda report: True, timeout_s=30)
+            open_session(operator.zenoh) as operator_session, open_session(planner.zenoh) as planner_session:
+        # The planner may not list the services (liveliness), the operator may: a goal sent before the
+        # controller subscribes would be lost.
+        StackClient(operator_session, ROBOT).wait_for(SERVICES, timeout_s=30)
+        client = StackClient(planner_session, ROBOT)
         client.put_goal(GRASP_POSE)
         settled = _report_when(client, lambda report: report.state == "settled", timeout_s=40)
         assert settled.mass_kg == pytest.approx(0.25, rel=0.02)
