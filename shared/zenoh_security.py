@@ -146,7 +146,11 @@ def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str,
             *subscribes(keys.estimate_mass), *subscribes(keys.heartbeat("estimator")), *publishes(keys.mass),
             *serves(keys.mass), *publishes(keys.event), *service_grants(keys, "reporter"),
         ],
-        "supervisor": [*subscribes(keys.heartbeat("*")), *watches_liveliness(keys.alive("*"))],
+        "supervisor": [
+            *subscribes(keys.heartbeat("*")), *publishes(keys.heartbeat("supervisor")),
+            Grant(("declare_subscriber",), "egress", keys.heartbeat("*")),  # another supervisor's (two machines)
+            *watches_liveliness(keys.alive("*")),
+        ],
     }
     for name in subsystems:
         table[name] = [*queries(keys.mass), *publishes(keys.goal)]

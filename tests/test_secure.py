@@ -217,6 +217,7 @@ PUT_ALLOWED: dict[str, set[str]] = {
     "sim/payload": {"operator"},
     "heartbeat/estimator": {"estimator"},  # each service beats on its own key only
     "heartbeat/gateway": {"gateway"},
+    "heartbeat/supervisor": {"supervisor"},
     # Super-set key expressions: denied to everyone, whatever they may put on one key below them.
     "*": set(),
     "**": set(),
@@ -264,10 +265,8 @@ class Witnesses:
     def on_sample(self, receiver: str, key: str) -> Callable[[zenoh.Sample], None]:
         return lambda sample: self.add(receiver, key, sample.payload.to_bytes().decode())
 
-    def on_query(self, receiver: str, key: str) -> Callable[[zenoh.Query], None]:
-        def answer(query: zenoh.Query) -> None:
-            query.reply(query.key_expr, receiver.encode())  # the querier tells local answers from remote ones
-        return answer
+    def on_query(self, key: str) -> Callable[[zenoh.Query], None]:
+        return lambda query: query.reply(query.key_expr, key.encode())
 
     def got(self, receiver: str, tag: str) -> bool:
         with self._lock:
@@ -300,13 +299,17 @@ def run_matrix(port: int, secrets: Path) -> list[Check]:
             return stack.enter_context(open_session(client_settings(port, secrets, identity)))
 
         sessions = {identity: connect(identity) for identity in IDENTITIES}
-        # Eavesdroppers have sessions of their own, wildcard ones one more: a legitimate subscriber in the
-        # same session would be handed the sample locally and hide what the router does.
+        # Witnesses, servers and eavesdroppers all have sessions of their own, apart from the sessions that
+        # act: a session hands its own puts and queries to its own subscribers and queryables locally, which
+        # would hide what the router does.
+        witness_sessions = {key: connect(receiver) for key, receiver in SUBSCRIBERS.items()}
+        server_sessions = {key: connect(server) for key, server in QUERYABLES.items()}
+        token_observer = connect("supervisor")
         eavesdroppers = {(identity, key): connect(identity)
                          for identity in IDENTITIES for key in ("one", *WILDCARD_SUBSCRIPTIONS)}
         handles: list[object] = []
-        for key, receiver in SUBSCRIBERS.items():
-            handles.append(sessions[receiver].declare_subscriber(_full(key), witnesses.on_sample(receiver, key)))
+        for key, session in witness_sessions.items():
+            handles.append(session.declare_subscriber(_full(key), witnesses.on_sample("witness", key)))
         for identity in IDENTITIES:
             for key in SUBSCRIBE_ALLOWED:
                 handles.append(eavesdroppers[(identity, "one")].declare_subscriber(
@@ -314,8 +317,8 @@ def run_matrix(port: int, secrets: Path) -> list[Check]:
             for key in WILDCARD_SUBSCRIPTIONS:
                 handles.append(eavesdroppers[(identity, key)].declare_subscriber(
                     key, witnesses.on_sample(f"eve-{identity}-{key}", key)))
-        for key, server in QUERYABLES.items():
-            handles.append(sessions[server].declare_queryable(_full(key), witnesses.on_query(server, key)))
+        for key, session in server_sessions.items():
+            handles.append(session.declare_queryable(_full(key), witnesses.on_query(key)))
         tokens = {identity: sessions[identity].liveliness().declare_token(KEYS.alive(identity))
                   for identity in IDENTITIES}
         time.sleep(SETTLE_S)
@@ -330,23 +333,20 @@ def run_matrix(port: int, secrets: Path) -> list[Check]:
 
         def query(identity: str, key: str) -> None:
             replies = sessions[identity].get(_full(key), timeout=1.0)
-            answered[(identity, key)] = any(
-                reply.ok is not None and reply.ok.payload.to_bytes().decode() != identity for reply in replies
-            )
+            answered[(identity, key)] = any(reply.ok is not None for reply in replies)
 
         def query_alive(identity: str) -> None:
             alive_seen[identity] = _alive(sessions[identity])
 
         _in_parallel([lambda i=i, k=k: query(i, k) for i in IDENTITIES for k in QUERY_ALLOWED]
                      + [lambda i=i: query_alive(i) for i in IDENTITIES])
+        tokens_seen = _alive(token_observer)
         time.sleep(SETTLE_S)
 
         checks = []
         for key, allowed in PUT_ALLOWED.items():
             for identity in IDENTITIES:
-                # Seen by a legitimate subscriber in another identity's session: it crossed the router.
-                tag = _tag(identity, "put", key)
-                observed = any(witnesses.got(receiver, tag) for receiver in set(SUBSCRIBERS.values()) - {identity})
+                observed = witnesses.got("witness", _tag(identity, "put", key))
                 checks.append(Check(identity, "put", _full(key), identity in allowed, observed))
         for key, allowed in SUBSCRIBE_ALLOWED.items():
             tag = _tag(PUBLISHERS[key], "publish", key)
@@ -361,8 +361,7 @@ def run_matrix(port: int, secrets: Path) -> list[Check]:
             for identity in IDENTITIES:
                 checks.append(Check(identity, "query", _full(key), identity in allowed, answered[(identity, key)]))
         for identity in IDENTITIES:
-            # Seen by a liveliness query from another session (the supervisor's own token is local to it).
-            observed = KEYS.alive(identity) in alive_seen["operator" if identity == "supervisor" else "supervisor"]
+            observed = KEYS.alive(identity) in tokens_seen
             checks.append(Check(identity, "liveliness token", KEYS.alive("<own>"), identity in OWN_TOKEN_ALLOWED,
                                 observed))
         for identity in IDENTITIES:
@@ -372,7 +371,7 @@ def run_matrix(port: int, secrets: Path) -> list[Check]:
         for identity in TOKEN_FORGERS:
             forged = sessions[identity].liveliness().declare_token(KEYS.alive("gateway"))
             time.sleep(0.2)
-            observed = KEYS.alive("gateway") in _alive(sessions["supervisor"])
+            observed = KEYS.alive("gateway") in _alive(token_observer)
             forged.undeclare()
             checks.append(Check(identity, "liveliness token", KEYS.alive("gateway"), False, observed))
         return checks
