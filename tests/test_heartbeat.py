@@ -192,7 +192,7 @@ def controller() -> ControllerService:
 
 
 def _state(seq: int, q: np.ndarray, payload: float = 0.0) -> StateEstimate:
-    return StateEstimate(stamp=seq * H, seq=seq, q=q.tolist(), v=[0.0] * len(q), payload_mass_kg=payload)
+    return StateEstimate(stamp=seq * H, seq=seq, q=q.tolist(), dq=[0.0] * len(q), payload_mass_kg=payload)
 
 
 def test_controller_replans_from_the_estimated_pose_after_a_gap(controller: ControllerService) -> None:

@@ -133,7 +133,7 @@ class ControllerService:
         return self._payload_kg
 
     def _command(self, state: StateEstimate, now: float) -> TorqueCommand:
-        q_hat, v_hat = np.array(state.q), np.array(state.v)
+        q_hat, v_hat = np.array(state.q), np.array(state.dq)
         why = self._resumed(state, now)
         self._previous, self._previous_at = state, now
         if why is not None and self.trajectory is not None:

@@ -84,7 +84,7 @@ class EstimatorService:
                 tick = self._step(message)
                 self._advance_tare()
                 state_pub.put(encode(StateEstimate(
-                    stamp=message.stamp, seq=message.seq, q=tick.q_ekf.tolist(), v=tick.v_ekf.tolist(),
+                    stamp=message.stamp, seq=message.seq, q=tick.q_ekf.tolist(), dq=tick.v_ekf.tolist(),
                     payload_mass_kg=tick.confident_mass_kg,
                 )))
                 mass_pub.put(encode(MassEstimate(

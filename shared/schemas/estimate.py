@@ -23,12 +23,12 @@ class StateEstimate(WireMessage):
     stamp: float = Field(ge=0, description="stamp of the joint_state it was computed from, s.")
     seq: int = Field(ge=0, description="seq of the joint_state it was computed from.")
     q: list[float] = joint_field("EKF joint positions, rad.")
-    v: list[float] = joint_field("EKF joint velocities, rad/s.")
+    dq: list[float] = joint_field("EKF joint velocities, rad/s (not `v`: that is every message's schema version).")
     payload_mass_kg: float = Field(
         ge=0, le=100, description="Mass the arm is confidently known to carry (0 if none yet), kg."
     )
 
-    _lengths = field_validator("q", "v")(check_joint_count)
+    _lengths = field_validator("q", "dq")(check_joint_count)
 
 
 class MassEstimate(WireMessage):
