@@ -92,17 +92,19 @@ class SeenHeartbeat:
 
 
 class HeartbeatTracker:
-    """The newest heartbeat of every service, fed by a Zenoh subscriber callback.
+    """The newest *valid* heartbeat of every service, fed by a Zenoh subscriber callback.
 
-    The callback only stores the payload and its arrival time under a lock (no decoding, no Zenoh,
-    nothing that blocks); :meth:`latest` decodes, in the caller's thread.
+    The callback decodes (a few tens of µs for a message capped at 64 KiB; it neither blocks nor calls
+    Zenoh) so that only valid beats are kept: a malformed or misaddressed one is counted and dropped,
+    and never displaces the last good beat. Storing raw payloads for later decoding would let one bad
+    message, or a flood of them, hide a healthy service's beats and get it killed as stalled.
     """
 
     def __init__(self, keys: Keys, clock: Callable[[], float] = time.monotonic) -> None:
         self._prefix = keys.key("heartbeat/")
         self._clock = clock
         self._lock = threading.Lock()
-        self._raw: dict[str, tuple[bytes, float]] = {}
+        self._seen: dict[str, SeenHeartbeat] = {}
         self.rejected = 0
 
     @property
@@ -111,26 +113,19 @@ class HeartbeatTracker:
         return self._prefix + "*"
 
     def on_sample(self, sample: zenoh.Sample) -> None:
-        service = str(sample.key_expr).removeprefix(self._prefix)
-        payload = bytes(sample.payload.to_bytes())
         received = self._clock()
+        service = str(sample.key_expr).removeprefix(self._prefix)
+        try:
+            heartbeat = decode(bytes(sample.payload.to_bytes()), Heartbeat)
+        except DecodeError:
+            heartbeat = None
         with self._lock:
-            self._raw[service] = (payload, received)
+            if heartbeat is None or heartbeat.service != service:
+                self.rejected += 1
+            else:
+                self._seen[service] = SeenHeartbeat(heartbeat, received)
 
     def latest(self, service: str) -> SeenHeartbeat | None:
-        """The newest valid heartbeat published as ``service``, or None (none yet, or not decodable)."""
+        """The newest valid heartbeat published as ``service``, or None if none came yet."""
         with self._lock:
-            raw = self._raw.get(service)
-        if raw is None:
-            return None
-        try:
-            heartbeat = decode(raw[0], Heartbeat)
-        except DecodeError:
-            with self._lock:
-                if self._raw.get(service) is raw:
-                    del self._raw[service]
-                    self.rejected += 1
-            return None
-        if heartbeat.service != service:
-            return None
-        return SeenHeartbeat(heartbeat, raw[1])
+            return self._seen.get(service)

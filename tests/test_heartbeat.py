@@ -133,7 +133,13 @@ def test_tracker_keeps_the_newest_beat_per_service_and_drops_garbage() -> None:
     tracker.on_sample(FakeSample("armscale/justina/heartbeat/estimator", FakePayload(encode(beat))))  # type: ignore[arg-type]
     assert tracker.latest("estimator") is None
     tracker.on_sample(FakeSample("armscale/justina/heartbeat/gateway", FakePayload(b"\xc1")))  # type: ignore[arg-type]
-    assert tracker.latest("gateway") is None and tracker.rejected == 1
+    assert tracker.latest("gateway") is None and tracker.rejected == 2
+    # and garbage never displaces a service's last good beat (else one bad message gets it killed as stalled)
+    clock.now += 0.05
+    for garbage in (b"\xc1", b"", encode(beat)[:-1]):
+        tracker.on_sample(FakeSample("armscale/justina/heartbeat/reporter", FakePayload(garbage)))  # type: ignore[arg-type]
+    seen_after = tracker.latest("reporter")
+    assert seen_after == seen and tracker.rejected == 5
 
 
 H = 0.004
