@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy import signal
 
 
 class ButterworthLowpass:
@@ -24,7 +23,13 @@ class ButterworthLowpass:
     def __init__(self, cutoff_hz: float, sample_rate_hz: float, channels: int, order: int = 4) -> None:
         if not 0.0 < cutoff_hz < sample_rate_hz / 2.0:
             raise ValueError(f"cutoff {cutoff_hz} Hz must be in (0, {sample_rate_hz / 2} Hz)")
+        # Imported here, not at the top: scipy.signal takes ~0.7 s to import, and every process that reads
+        # the deployment config (gateway, controller, reporter, supervisor) imports this module without
+        # filtering anything; a restarted service is back that much sooner.
+        from scipy import signal
+
         self.cutoff_hz = cutoff_hz
+        self._sosfilt = signal.sosfilt
         self.sos = signal.butter(order, cutoff_hz, btype="low", fs=sample_rate_hz, output="sos")
         self.channels = channels
         self._zi_unit = signal.sosfilt_zi(self.sos)
@@ -39,7 +44,7 @@ class ButterworthLowpass:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Filter one sample (channels,) and return the output (channels,)."""
-        y, self.zi = signal.sosfilt(self.sos, x[np.newaxis, :], axis=0, zi=self.zi)
+        y, self.zi = self._sosfilt(self.sos, x[np.newaxis, :], axis=0, zi=self.zi)
         return y[0]
 
 
