@@ -1,19 +1,24 @@
 """The accuracy table: final mass estimate, its error, and how fast it gets there, per method and case.
 
 What it measures: one ``deploy.simulate.run`` (``--duration`` s, default 20) per case x method x
-seed (methods ``lsq``, ``smo`` and ``paper``), with ``SimulationConfig(robot, mass_kg, com_offset,
-param_error, estimator={"method": m}, seed=s)``. The cases:
+seed (methods ``lsq``, ``smo``, ``paper`` and ``momentum``; ``--seeds``, default 3), with
+``SimulationConfig(robot, mass_kg, com_offset, param_error, estimator={"method": m}, seed=s)``, on
+the defaults otherwise (so ``lsq`` fits the CoM with the mass). The cases:
 
 * ``justina m=...``: Justina with 0.1, 0.25 and 0.5 kg at the profile's grasp point.
 * ``justina perr=...``: 0.25 kg with the estimator's link masses and inertias off by -20% / +20%;
   ``... tare``: the same after a tare pass with the gripper empty (lsq and momentum; the SMO methods
   have no tare and run without it).
-* ``justina l=...``: 0.25 kg whose true CoM sits l = 0.18, 0.21, 0.24 m from joint 6 (the profile's
-  grasp point, which the estimator keeps assuming, is 0.205 m from it along the grasp frame's x:
-  com_offset = (0.075 + l - 0.205, 0, 0)). A point-mass estimate that is right about the torque but
-  wrong about the lever reads m*l/0.205, i.e. about -12%, +2.4% and +17%: those rows measure how the
-  method behaves under a CoM error, not a defect.
+* ``justina l=...``: 0.25 kg whose true CoM sits l = 0.18 or 0.235 m from joint 6 (the profile's
+  grasp point is 0.205 m from it along the grasp frame's x: com_offset = (0.075 + l - 0.205, 0, 0);
+  0.235 is the object 3 cm off centre along the fingers). The methods that assume the grasp point
+  (all but ``lsq``) are right about the torque but wrong about the lever and read m*l/0.205, i.e.
+  about -12% and +15%, as the paper's fixed-l formula does; ``lsq`` fits the CoM.
+* ``justina y+3cm``, ``justina z+3cm``: 0.25 kg 3 cm off centre across the fingers (y) and along the
+  approach axis (z).
 * ``katana m=...``: Katana with 0.1 and 0.2 kg at its grasp point.
+* ``panda m=1``: 1 kg on ``tests/data/panda_like.urdf`` (our own Panda-like 7-DoF model) through
+  ``--urdf``, with the automatic profile: no hand-set gains, grasp pose chosen from the model.
 
 Columns (from ``deploy.simulate.summarize``; with ``--seeds N`` every number is the mean over seeds):
 
@@ -30,6 +35,11 @@ Columns (from ``deploy.simulate.summarize``; with ``--seeds N`` every number is 
   from t = 0 (the arm starts moving at ``hold_before_s``, 0.5 s by default, for ~2 s); unlike
   ``settle s`` it does not wait for the arm to stop. ``-``: never (or, with seeds, not in every run).
 * ``over %``: overshoot, the largest estimate above the true mass, in percent of it.
+* ``motion err %``: ``during_motion_error_pct``, the median |error| of the estimates published while
+  ‖q̇‖ > 0.1 rad/s (mean over seeds).
+* ``2σ cover``: in how many of the seeds the true mass lies within the last estimate ±2σ (goal for
+  ``lsq``: 90%; σ covers noise, not model error, so the untared ``perr`` rows are not expected to).
+* ``com err mm``: ``lsq`` only, distance of the fitted CoM from the true one (mean over seeds).
 
 The last line compares the default case (Justina, 0.25 kg) with the authors' run: ~50% overshoot
 and ~5 s to settle (their plot: ../shared/reference/justina_mass_estimation.png from the project).
@@ -69,7 +79,13 @@ COLUMNS = [
     Column("settled_at_s", "in band s", ".2f"),
     Column("overshoot_pct", "over %", ".1f"),
     Column("during_motion_error_pct", "motion err %", ".2f"),
+    Column("coverage_cell", "2σ cover"),
+    Column("com_error_mm", "com err mm", ".1f"),
 ]
+PANDA_URDF = Path(__file__).resolve().parents[1] / "tests" / "data" / "panda_like.urdf"
+PANDA_FRAMES = {"base_frame": "panda_link0", "tip_frame": "panda_tcp"}
+NO_TARE_METHODS = ("smo", "paper")
+"""Methods without a tare: on a ``tare`` case they would repeat the untared row, so they are left out."""
 
 
 def cases() -> list[dict[str, Any]]:
@@ -88,16 +104,22 @@ def cases() -> list[dict[str, Any]]:
             "case": f"justina l={lever:g}", "robot": "justina", "mass_kg": 0.25,
             "com_offset": (round(JUSTINA_GRASP_X + lever - JUSTINA_GRASP_L, 6), 0.0, 0.0),
         }
-        for lever in (0.18, 0.21, 0.24)
+        for lever in (0.18, 0.235)
+    ]
+    out += [
+        {"case": "justina y+3cm", "robot": "justina", "mass_kg": 0.25, "com_offset": (JUSTINA_GRASP_X, 0.03, 0.0)},
+        {"case": "justina z+3cm", "robot": "justina", "mass_kg": 0.25, "com_offset": (JUSTINA_GRASP_X, 0.0, 0.03)},
     ]
     out += [{"case": f"katana m={m:g}", "robot": "katana", "mass_kg": m} for m in (0.1, 0.2)]
+    out += [{"case": "panda m=1", "robot": "panda_like", "mass_kg": 1.0, "urdf": PANDA_URDF}]
     return out
 
 
 def run_one(job: tuple[dict[str, Any], str, int, float]) -> dict[str, Any]:
     case, method, seed, duration = job
+    arm = {"urdf": case["urdf"], **PANDA_FRAMES} if "urdf" in case else {"robot": case["robot"]}
     config = SimulationConfig(
-        robot=case["robot"], mass_kg=case["mass_kg"], com_offset=case.get("com_offset"),
+        **arm, mass_kg=case["mass_kg"], com_offset=case.get("com_offset"),
         param_error=case.get("param_error", 0.0), estimator={"method": method}, duration_s=duration, seed=seed,
         tare=case.get("tare", False) and method in ("lsq", "momentum"),
     )
@@ -106,8 +128,11 @@ def run_one(job: tuple[dict[str, Any], str, int, float]) -> dict[str, Any]:
     inside = np.isfinite(mass) & (np.abs(mass - case["mass_kg"]) <= SETTLE_BAND * case["mass_kg"])
     outside = np.nonzero(~inside)[0]
     settled_at = float(t[0]) if outside.size == 0 else float(t[outside[-1] + 1]) if outside[-1] + 1 < t.size else None
+    summary = result.summary
+    estimate, std = summary["estimated_mass_kg"], summary["std_kg"]
+    covered = None if estimate is None or std is None else abs(estimate - case["mass_kg"]) <= 2.0 * std
     return {
-        **result.summary, "settled_at_s": settled_at, "warnings": warnings,
+        **summary, "settled_at_s": settled_at, "warnings": warnings, "covered": covered,
         "motion_start_s": float(getattr(config, "hold_before_s", 0.0)),
     }
 
@@ -125,6 +150,8 @@ def aggregate(case: dict[str, Any], method: str, runs: list[dict[str, Any]]) -> 
     if settles and len(settles) < n:
         cell += f" ({len(settles)}/{n})"
     errors = [r["error_pct"] for r in runs]
+    covered = [r["covered"] for r in runs if r["covered"] is not None]
+    com_errors = [r["com_error_m"] for r in runs if r.get("com_error_m") is not None]
     return {
         "case": case["case"], "method": method, "robot": case["robot"], "com_offset": case.get("com_offset"),
         "param_error": case.get("param_error", 0.0), "seeds": n,
@@ -139,6 +166,9 @@ def aggregate(case: dict[str, Any], method: str, runs: list[dict[str, Any]]) -> 
         "motion_start_s": runs[0]["motion_start_s"], "motion_duration_s": runs[0].get("trajectory_duration_s"),
         "overshoot_pct": _mean([r["overshoot_pct"] for r in runs]),
         "during_motion_error_pct": _mean([r.get("during_motion_error_pct") for r in runs]),
+        "covered_runs": sum(covered), "sigma_runs": len(covered),
+        "coverage_cell": f"{sum(covered)}/{len(covered)}" if covered else "-",
+        "com_error_mm": 1e3 * float(np.mean(com_errors)) if com_errors else None,
         "final_reason": sorted({str(r["final_reason"]) for r in runs}),
         "warnings": sorted({w for r in runs for w in r["warnings"]}),
     }
@@ -165,10 +195,21 @@ def comparison(rows: list[dict[str, Any]]) -> str | None:
     )
 
 
+def coverage(rows: list[dict[str, Any]]) -> str | None:
+    """lsq's ±2σ coverage over every row whose model is right (untared parameter error left out)."""
+    mine = [r for r in rows if r["method"] == "lsq" and not (r["param_error"] and "tare" not in r["case"])]
+    runs = sum(r["sigma_runs"] for r in mine)
+    if not runs:
+        return None
+    covered = sum(r["covered_runs"] for r in mine)
+    return (f"lsq ±2σ coverage over {len(mine)} rows without uncorrected model error: {covered}/{runs} runs "
+            f"({100.0 * covered / runs:.0f}%; goal >= 90%).")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    parser.add_argument("--seeds", type=int, default=1, help="noise seeds 0..N-1 per row, averaged (default 1)")
+    parser.add_argument("--seeds", type=int, default=3, help="noise seeds 0..N-1 per row, averaged (default 3)")
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2; 1 = in process)")
     parser.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
     parser.add_argument("--cases", nargs="+", default=None, help="only cases whose name starts with one of these")
@@ -176,23 +217,22 @@ def main() -> None:
     args = parser.parse_args()
 
     selected = [c for c in cases() if args.cases is None or any(c["case"].startswith(p) for p in args.cases)]
-    jobs = [(c, m, s, args.duration) for c in selected for m in args.methods for s in range(args.seeds)]
+    pairs = [(c, m) for c in selected for m in args.methods if not (c.get("tare") and m in NO_TARE_METHODS)]
+    jobs = [(c, m, s, args.duration) for c, m in pairs for s in range(args.seeds)]
     t0 = time.perf_counter()
     summaries = parallel_map(run_one, jobs, args.jobs)
     wall = time.perf_counter() - t0
     rows = []
-    for i, case in enumerate(selected):
-        for j, method in enumerate(args.methods):
-            start = (i * len(args.methods) + j) * args.seeds
-            rows.append(aggregate(case, method, summaries[start : start + args.seeds]))
+    for i, (case, method) in enumerate(pairs):
+        rows.append(aggregate(case, method, summaries[i * args.seeds : (i + 1) * args.seeds]))
     title = (
         f"Mass estimation accuracy, {args.duration:g} s runs, {args.seeds} seed(s) per row "
         f"({len(jobs)} runs in {wall:.0f} s, {args.jobs} jobs)"
     )
     emit(rows, COLUMNS, args.json, title)
-    line = comparison(rows)
-    if line is not None:
-        print(line, file=sys.stderr if args.json else sys.stdout)
+    for line in (comparison(rows), coverage(rows)):
+        if line is not None:
+            print(line, file=sys.stderr if args.json else sys.stdout)
     report_warnings(rows, lambda r: f"{r['case']} {r['method']}")
 
 
