@@ -244,6 +244,9 @@ class MassEstimator:
             if config.estimate_com and config.method == "lsq" else None
         )
         self.rls = RecursiveMassLeastSquares(sample_period_s, config.lsq_memory_s, columns=4 if self.com_rls else 1)
+        if self.com_rls is not None:
+            # Until the CoM is fitted, the mass takes the assumed grasp point.
+            self.rls.set_direction(np.concatenate([[1.0], grasp.offset]))
         self.change_detector = PayloadChangeDetector(config.change_min_kg, config.change_sigmas)
         self.payload_changes = 0
         self.last_change_kg: tuple[float, float] | None = None
@@ -469,7 +472,9 @@ class MassEstimator:
             self._change_from = float(self.change_detector.reference_kg)
             self.rls.reset()
             if self.com_rls is not None:
+                # A new object: back to the assumed grasp point, as at the start.
                 self.com_rls.reset()
+                self.rls.set_direction(np.concatenate([[1.0], self.grasp.offset]))
             self._fault_mass = max(block_mass, 0.0)
 
     def _unit_payload_terms(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
