@@ -128,6 +128,8 @@ def main() -> None:
     parser.add_argument("--services", default=",".join(SERVICES))
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    # SIGTERM unwinds like Ctrl-C, so the supervisor still stops its children (they are in their own sessions).
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     config = DeploymentConfig.model_validate({
