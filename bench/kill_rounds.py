@@ -82,6 +82,10 @@ class Watch(logging.Handler):
         with self.data_lock:
             return next((t for t, s, p in self.beats if s == service and p == pid), None)
 
+    def first_report(self, since: float, state: str) -> float | None:
+        with self.data_lock:
+            return next((t for t, s in self.reports if t > since and s == state), None)
+
     def first_valid_report(self, since: float) -> float | None:
         with self.data_lock:
             return next((t for t, state in self.reports if t > since and state != "invalid"), None)
@@ -146,7 +150,11 @@ def main() -> None:
                        session.declare_subscriber("armscale/justina/mass", watch.on_report)]
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=60)
         session.put("armscale/justina/goal", msgpack.packb({"q": load_profile("justina").grasp_pose}))
-        _wait(lambda: watch.first_valid_report(0.0), 60)
+        # Rounds start once the arm stands at the goal with the object weighed: a controller killed mid-move
+        # comes back holding the pose it finds (it does not know a goal from before), which may be one where
+        # the weight is unobservable, and every later round would then wait for a valid report in vain.
+        if _wait(lambda: watch.first_report(0.0, "settled"), 90) is None:
+            raise RuntimeError("the stack never settled on the object's mass")
         for service in args.services.split(","):
             for sig in (signal.SIGKILL, signal.SIGSTOP):
                 results = []

@@ -16,7 +16,9 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import msgpack
 import pytest
+import zenoh
 
 from deploy import supervisor as sv
 from deploy.config import DeploymentConfig
@@ -51,6 +53,8 @@ FAKE_COMMON = textwrap.dedent(
             session = open_session(ZenohSettings(**config["zenoh"]))
             print(f"{name} INFO zenoh ok", file=sys.stderr)
         note("start", name)
+        if behaviour == "crash":
+            sys.exit(1)
         print(f"{name} INFO up robot {config['robot']}", file=sys.stderr)
         while not stop:
             time.sleep(0.02)
@@ -285,3 +289,31 @@ def test_armscale_up_with_bad_config_prints_one_line_and_exits_2(
     assert main(["up", "--config", str(bad)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("armscale up: ") and "supervisor.stop_timeout_s" in err
+
+
+def test_a_restart_storm_is_rate_limited_and_reported(fakes: Fakes, caplog: pytest.LogCaptureFixture) -> None:
+    """A service that dies at once, again and again: restarts slow down, and the storm is said out loud."""
+    fakes.behave("controller", "crash")
+    port = free_port()
+    config = make_config(port, ["gateway", "controller"], restart_backoff_s=0.05, restart_backoff_max_s=0.8,
+                         storm_restarts=3, storm_window_s=60)
+    beats: list[dict] = []
+    with sv.Supervisor(config, log_sink=lambda line: None) as sup:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", f'["tcp/127.0.0.1:{port}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as session:
+            subscriber = session.declare_subscriber(
+                "armscale/justina/heartbeat/supervisor", lambda s: beats.append(msgpack.unpackb(s.payload.to_bytes()))
+            )
+            assert wait_for(lambda: "controller" in sup.in_storm, 10.0)
+            counted = sup.restart_counts["controller"]
+            time.sleep(2.0)
+            # Without the rate limit, 2 s at 0.05 s apart would be ~20 more restarts (each start takes ~0.1 s).
+            assert sup.restart_counts["controller"] - counted <= 4
+            assert wait_for(lambda: any(b["health"] == "degraded" and "restart storm" in b["detail"] for b in beats),
+                            3.0)
+            subscriber.undeclare()
+        assert sup.is_running("gateway"), "a storm in one service leaves the others alone"
+    assert any("restart storm" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
