@@ -80,8 +80,9 @@ CONFIG_FAILURES_TO_GIVE_UP = 3
 STOP_BUDGET_S = 4.0
 #: After SIGKILL, how long to wait for the kernel to let us reap the child.
 KILL_WAIT_S = 0.3
-#: How often the monitor looks at the children; bounds restart latency on top of the backoff.
-POLL_S = 0.05
+#: How often the monitor looks at the children; bounds restart latency on top of the backoff, and stall
+#: detection on top of its 3 heartbeat periods (0.3 s by default: 20 ms keeps it within 7% of that).
+POLL_S = 0.02
 
 log = logging.getLogger("supervisor")
 
