@@ -53,6 +53,7 @@ class DynamixelGateway:
         self.watchdog_rearms = 0
         self._started = time.monotonic()
         self._last_write = self._started
+        self._retry_at = self._started
         self._logged_state = self.safety.state
 
     def run(self, stop: StopFlag) -> int:
@@ -65,21 +66,22 @@ class DynamixelGateway:
         publisher = self.session.declare_publisher(keys.joint_state)
         subscriber = self.session.declare_subscriber(keys.torque_command, self.inbox.callback(keys.torque_command))
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
-        # Bring-up retries wait RECOVER_PERIOD_S in one go: beating slower than that keeps a gateway that
-        # waits for its bus from being taken for a stalled one.
-        heartbeat = HeartbeatPublisher(self.session, keys, SERVICE,
-                                       max(self.config.heartbeat.period_s, RECOVER_PERIOD_S))
+        heartbeat = HeartbeatPublisher(self.session, keys, SERVICE, self.config.heartbeat.period_s)
         try:
             while not stop.stopped:
                 if self.arm.state is not Lifecycle.ACTIVE:
                     heartbeat.beat("error", f"motors {self.arm.state.name.lower()}")
-                elif self.safety.state != "active":
+                    # Between bring-up attempts the loop keeps beating: a gateway waiting for its bus is
+                    # in error, not stalled.
+                    if time.monotonic() >= self._retry_at:
+                        self._bring_up()
+                    else:
+                        stop.event.wait(min(heartbeat.poll_s, self._retry_at - time.monotonic()))
+                    continue
+                if self.safety.state != "active":
                     heartbeat.beat("safe_state", self.safety.reason)
                 else:
                     heartbeat.beat()
-                if self.arm.state is not Lifecycle.ACTIVE:
-                    self._bring_up(stop)
-                    continue
                 self._cycle(publisher)
         finally:
             bus = self.arm.bus
@@ -95,12 +97,12 @@ class DynamixelGateway:
             publisher.undeclare()
         return EXIT_OK
 
-    def _bring_up(self, stop: StopFlag) -> None:
+    def _bring_up(self) -> None:
         try:
             q = self.arm.recover() if self.arm.state is Lifecycle.ERROR else self.arm.activate()
         except HardwareError as e:
             self.log.warning("%s; retrying in %.1f s", e, RECOVER_PERIOD_S)
-            stop.event.wait(RECOVER_PERIOD_S)
+            self._retry_at = time.monotonic() + RECOVER_PERIOD_S
             return
         # Activation wrote gravity hold; the safety layer starts from it, and nothing offered before the
         # outage is ever applied.
