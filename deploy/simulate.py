@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from deploy.config import ReporterConfig
+from gateway.safety import JointLimits, SafetyConfig, TorqueLimiter
 from gateway.sim.plant import PlantConfig, SimulatedArm
 from services.controller.pd_gravity import PDGravityController
 from services.controller.trajectory import QuinticTrajectory
@@ -158,6 +159,8 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
     controller = PDGravityController(nominal, np.array(profile.kp), np.array(profile.kd), grasp)
     trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s)
 
+    # The gateways' torque limiter sits between controller and plant here too, as in the distributed system.
+    limiter = TorqueLimiter(JointLimits.of(robot), plant.dt, SafetyConfig().torque_rise_time_s)
     sample = plant.reset(home)
     tick = estimator.reset(sample)
     # The reporter runs too, on the per-sample estimates, as in the distributed system.
@@ -171,7 +174,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
             plant.set_payload(payload.model_copy(update={"mass_kg": changes.pop(0)[1]}))
         q_d, v_d, _ = trajectory.sample(sample.stamp_s)
         command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d, tick.confident_mass_kg)
-        sample = plant.step(command.tau)
+        sample = plant.step(limiter.limit(command.tau, sample.q, plant.velocity_reading()))
         tick = estimator.update(sample)
         trace.t.append(sample.stamp_s)
         trace.q_true.append(plant.q.copy())
