@@ -107,7 +107,10 @@ class SupervisorConfig(BaseModel):
         default=None, description="Harden that router: mutual TLS, passwords, deny-by-default access control and "
         "message size caps (deploy/secure/); none: open to every local client.",
     )
-    restart_backoff_s: float = Field(default=0.5, gt=0, le=60, description="Restart delay, s (doubles in a storm).")
+    restart_backoff_s: float = Field(
+        default=0.2, gt=0, le=60,
+        description="Restart delay, s (doubles in a storm). Short: a restart must be back within 2 s, imports included.",
+    )
     restart_backoff_max_s: float = Field(default=8.0, gt=0, le=600, description="Longest restart delay, s.")
     stop_timeout_s: float = Field(default=1.0, gt=0, le=10, description="Wait per service after SIGTERM, s.")
     storm_restarts: int = Field(
