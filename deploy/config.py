@@ -109,7 +109,7 @@ class SupervisorConfig(BaseModel):
     )
     restart_backoff_s: float = Field(
         default=0.2, gt=0, le=60,
-        description="Restart delay, s (doubles in a storm). Short: a restart must be back within 2 s, imports included.",
+        description="Restart delay, s (doubles in a storm); short, as a restart must be back within 2 s.",
     )
     restart_backoff_max_s: float = Field(default=8.0, gt=0, le=600, description="Longest restart delay, s.")
     stop_timeout_s: float = Field(default=1.0, gt=0, le=10, description="Wait per service after SIGTERM, s.")
