@@ -94,7 +94,8 @@ def _joints(n: int) -> list[float]:
 def template(schema: type[WireMessage], n: int = N_JOINTS) -> dict[str, Any]:
     """A valid message of ``schema`` with every optional field set (so each field's type shows)."""
     builders: dict[type[WireMessage], Any] = {
-        JointState: lambda: JointState(stamp=1.5, seq=3, q=_joints(n), tau=_joints(n)),
+        JointState: lambda: JointState(stamp=1.5, seq=3, q=_joints(n), tau=_joints(n), safe_state="hold",
+                                       safe_reason="watchdog: no valid command for 50 ms"),
         TorqueCommand: lambda: TorqueCommand(answers_stamp=1.5, answers_seq=3, tau=_joints(n)),
         StateEstimate: lambda: StateEstimate(stamp=1.5, seq=3, q=_joints(n), dq=_joints(n), payload_mass_kg=0.25),
         MassEstimate: lambda: MassEstimate(stamp=1.5, seq=3, mass_kg=0.25, std_kg=0.01, reason="still",
