@@ -101,6 +101,20 @@ def _wait(get: Callable[[], float | None], timeout_s: float) -> float | None:
     return None
 
 
+def _at_goal_and_settled(session: zenoh.Session, watch: Watch, goal: bytes) -> None:
+    """Every round starts with the arm at the goal and the object weighed.
+
+    A restarted sim gateway is a new simulated arm, at home; a controller killed mid-move comes back holding
+    the pose it finds (it knows no goal from before). Either pose may be one where the weight is
+    unobservable, and the round would then wait for a valid report in vain. So the goal is put again
+    (a no-op when the arm is there) and the round waits for a settled report that arrived after it.
+    """
+    asked = time.monotonic()
+    session.put("armscale/justina/goal", goal)
+    if _wait(lambda: watch.first_report(asked, "settled"), 90) is None:
+        raise RuntimeError("the stack never settled on the object's mass at the goal")
+
+
 def one_round(supervisor: Supervisor, watch: Watch, service: str, sig: signal.Signals) -> dict[str, float | None]:
     old = supervisor.pids()[service]
     if old is None:
@@ -149,16 +163,12 @@ def main() -> None:
         subscribers = [session.declare_subscriber("armscale/justina/heartbeat/*", watch.on_beat),
                        session.declare_subscriber("armscale/justina/mass", watch.on_report)]
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=60)
-        session.put("armscale/justina/goal", msgpack.packb({"q": load_profile("justina").grasp_pose}))
-        # Rounds start once the arm stands at the goal with the object weighed: a controller killed mid-move
-        # comes back holding the pose it finds (it does not know a goal from before), which may be one where
-        # the weight is unobservable, and every later round would then wait for a valid report in vain.
-        if _wait(lambda: watch.first_report(0.0, "settled"), 90) is None:
-            raise RuntimeError("the stack never settled on the object's mass")
+        goal = msgpack.packb({"q": load_profile("justina").grasp_pose})
         for service in args.services.split(","):
             for sig in (signal.SIGKILL, signal.SIGSTOP):
                 results = []
                 for index in range(args.rounds):
+                    _at_goal_and_settled(session, watch, goal)
                     results.append(one_round(supervisor, watch, service, sig))
                     print(f"{service} {sig.name} round {index + 1}: {results[-1]}", file=sys.stderr, flush=True)
                 row: dict[str, object] = {"service": service, "signal": sig.name, "rounds": args.rounds}
