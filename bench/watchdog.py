@@ -9,7 +9,8 @@ process, so commands stop mid-stream exactly as a wedged controller would stop t
 Columns, all on the gateway's own sample clock (``joint_state.stamp``), so the observer's scheduling
 does not enter:
 
-* ``entry ms``: from the stamp of the last sample a command answered to the start of the first interval
+* ``entry ms``: from the stamp of the last sample a command answered (the watchdog counts from it, however
+  late the command arrived) to the start of the first interval
   the gateway spent in its safe state (the sample *labelled* with it, minus one period: the label is the
   state over the interval that ends at that sample). Goal ≤ 50 ms.
 * ``resume ms``: from SIGCONT to the first interval following commands again (the thawed controller's

@@ -8,10 +8,11 @@ Both gateways (sim and Dynamixel) run every sample through a :class:`SafetyLayer
    ``command_max_age_s`` by its answered stamp, and does not answer a sample from the start guard
    (``start_guard_s`` after activation, against a controller left running from before).
 2. **Watchdog.** Without a valid command for ``watchdog_timeout_s`` the gateway takes its configured safe
-   state itself: ``hold`` (gravity of its own model plus damping), ``damp`` or ``torque_off``. It enters
-   it at the sample whose interval would end past the timeout, so no command is ever applied longer than
-   the timeout after it arrived. It leaves only on fresh valid commands, blended in from the safe torque
-   over ``ramp_in_s``.
+   state itself: ``hold`` (gravity of its own model plus damping), ``damp`` or ``torque_off``. The timeout
+   counts from the sample the last valid command answered, and the safe state starts with the interval
+   that would end past it, so no command is applied longer than the timeout after the sample it was
+   computed from, however late it arrived. It leaves only on fresh valid commands, blended in from the
+   safe torque over ``ramp_in_s``.
 3. **Torque limiter.** Every torque, commanded or safe, is clamped to the joint effort limits; effort
    pushing further past a position limit, or beyond a velocity limit, is zeroed; then its change per
    sample is limited to ``effort_limit / torque_rise_time_s``. Zeroing goes through the rate limit too,
@@ -200,7 +201,6 @@ class SafetyLayer:
         self._samples: OrderedDict[int, float] = OrderedDict()
         self._activated_at: float | None = None
         self._command: TorqueCommand | None = None
-        self._command_received_at = -np.inf
         self._state: GatewayState = config.safe_state
         self._reason = "not active"
         self._ramp_start: float | None = None
@@ -218,7 +218,6 @@ class SafetyLayer:
         self._activated_at = stamp
         self._samples.clear()
         self._command = None
-        self._command_received_at = -np.inf
         self._enter_safe(None, f"start guard ({self.config.start_guard_s * 1e3:.0f} ms after activation)")
         self.limiter.reset(np.zeros(self.robot.n) if tau_now is None else tau_now)
 
@@ -239,7 +238,6 @@ class SafetyLayer:
             return reason
         if self._command is None or command.answers_seq >= self._command.answers_seq:
             self._command = command
-            self._command_received_at = now
         return None
 
     def decide(self, now: float, q: np.ndarray, v: np.ndarray) -> SafetyDecision:
@@ -247,18 +245,15 @@ class SafetyLayer:
         command = self._command
         config = self.config
         safe_tau = self._safe_torque(q, v)
-        # The interval decided now ends at now + dt: a command whose watchdog or age would run out before
-        # then is not applied at all, so none is ever applied past its limits.
+        # The interval decided now ends at now + dt: a command whose watchdog would run out before then is
+        # not applied at all, so none is ever applied past it. The watchdog counts from the sample the command
+        # answers, not from its arrival: a late command buys no extra time.
         end = now + self.dt
         if command is None:
             wish = safe_tau
-        elif end - self._command_received_at > config.watchdog_timeout_s + _STAMP_TOLERANCE_S:
+        elif end - command.answers_stamp > config.watchdog_timeout_s + _STAMP_TOLERANCE_S:
             self._command = None
             self._enter_safe("watchdog", f"watchdog: no valid command for {config.watchdog_timeout_s * 1e3:.0f} ms")
-            wish = safe_tau
-        elif end - command.answers_stamp > config.command_max_age_s + _STAMP_TOLERANCE_S:
-            self._command = None
-            self._enter_safe("stale", f"last command older than {config.command_max_age_s * 1e3:.0f} ms")
             wish = safe_tau
         else:
             if self._state != "active":

@@ -100,8 +100,9 @@ def test_gateway_applies_only_fresh_commands_and_holds_within_the_watchdog(robot
         after_entry = [s for s in stale if s["stamp"] > first_hold["stamp"]]
         assert not any(_active(after_entry))
 
-        # Future-stamped commands (answering samples not yet sent): never applied.
-        future = controller.run(0.3, lambda s: (s["seq"] + 5, s["stamp"] + 5 * DT))
+        # Future-stamped commands (answering samples not yet sent, even if this test lags seconds behind the
+        # gateway on a loaded machine): never applied.
+        future = controller.run(0.3, lambda s: (s["seq"] + 1000, s["stamp"] + 1000 * DT))
         assert not any(_active(future))
         held = np.array([s["tau"] for s in future[-20:]])
         gravity = np.array([robot.gravity_torque(np.array(s["q"])) for s in future[-20:]])
