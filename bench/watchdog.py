@@ -2,7 +2,7 @@
 
 What it runs: the whole stack as ``armscale up`` runs it (supervisor, router, the four services, simulated
 Justina in real time on a free loopback port). Once commands flow, each round SIGSTOPs the controller
-process, so commands stop mid-stream exactly as a wedged controller would stop them, waits 0.2 s
+process, so commands stop mid-stream exactly as a wedged controller would stop them, waits 0.15 s
 (under the supervisor's stall limit), then SIGCONTs it. An observer session subscribes to
 ``joint_state`` and ``torque_command``.
 
@@ -43,21 +43,24 @@ from deploy.supervisor import Supervisor
 
 KEY = "armscale/justina"
 DT = 0.004
-FROZEN_S = 0.2
+FROZEN_S = 0.15
 
 
 def _round(arrivals: queue.Queue, pid: int) -> dict[str, object]:
     last_answered = _drain(arrivals)
     os.kill(pid, signal.SIGSTOP)
-    entry = None
     # Frozen for less than the supervisor's stall limit (3 heartbeat periods), or it kills and restarts it.
     deadline = time.monotonic() + FROZEN_S
+    states = []
     while time.monotonic() < deadline:
         kind, message, _ = arrivals.get(timeout=1.0)
         if kind == "command":
             last_answered = max(last_answered, message["answers_stamp"])
-        elif message["safe_state"] != "active" and entry is None and last_answered >= 0:
-            entry = message
+        else:
+            states.append(message)
+    # Judged once the window is over: commands and joint states travel on different keys, and a loaded
+    # machine may deliver the last commands to this observer after the states that followed them.
+    entry = next((m for m in states if m["stamp"] > last_answered and m["safe_state"] != "active"), None)
     os.kill(pid, signal.SIGCONT)
     thawed = time.monotonic()
     resumed_s = None
