@@ -49,6 +49,8 @@ class SimGateway:
         })
         self.plant = SimulatedArm(robot, profile.default_payload(gateway.initial_payload_kg), plant_config)
         self.inbox = Inbox(maxsize=256)
+        # Grasp/release requests have a queue of their own, so no flood of commands can push one out.
+        self.requests = Inbox(maxsize=16)
         self.rejects = RejectCounter(log)
         self.safety = SafetyLayer(robot, gateway.safety, self.plant.dt)
         self._answered_seq = -1
@@ -59,7 +61,7 @@ class SimGateway:
         publisher = self.session.declare_publisher(keys.joint_state)
         subscribers = [
             self.session.declare_subscriber(keys.torque_command, self.inbox.callback(keys.torque_command)),
-            self.session.declare_subscriber(keys.sim_payload, self.inbox.callback(keys.sim_payload)),
+            self.session.declare_subscriber(keys.sim_payload, self.requests.callback(keys.sim_payload)),
         ]
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
         heartbeat = HeartbeatPublisher(self.session, keys, SERVICE, self.config.heartbeat.period_s)
@@ -80,6 +82,8 @@ class SimGateway:
                 else:
                     next_tick += self.plant.dt
                     self._drain(until=next_tick, sample=sample)
+                while (request := self.requests.get(timeout_s=0.0)) is not None:
+                    self._handle(*request, sample=sample)
                 decision = self.safety.decide(sample.stamp_s, sample.q, self.plant.velocity_reading())
                 if decision.state != self._logged_state:
                     self._logged_state = decision.state

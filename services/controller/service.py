@@ -31,8 +31,9 @@ from shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag, service_mai
 SERVICE = "controller"
 RESUME_GAP_SAMPLES = 25
 """Samples missed (100 ms at 250 Hz) after which the state stream counts as resumed, not continued."""
-RESUME_GAP_S = 0.1
-"""Wall-clock silence after which it counts as resumed (lock-step gateways advance slowly without us)."""
+RESUME_GAP_S = 0.5
+"""Wall-clock silence after which it counts as resumed (lock-step gateways advance slowly without us). Above
+the lock-step timeout (0.2 s), which a loaded machine hits now and then without any service missing."""
 RESUME_JUMP_RAD = 0.05
 """A joint estimate moving this much in one sample (12 rad/s at 250 Hz) is a jump, not motion."""
 PAYLOAD_HOLD_S = 10.0
@@ -52,6 +53,9 @@ class ControllerService:
             GraspPoint(profile.grasp_frame, np.array(profile.grasp_offset)),
         )
         self.inbox = Inbox(maxsize=64)
+        # Goals have a queue of their own: in the shared one, 64 samples of estimate/state (a quarter second
+        # of a stalled loop) pushed a goal out as the oldest message, and the arm never moved.
+        self.goals = Inbox(maxsize=16)
         self.rejects = RejectCounter(self.log)
         self.trajectory: QuinticTrajectory | None = None
         self._pending_goal: np.ndarray | None = None
@@ -66,7 +70,7 @@ class ControllerService:
         publisher = self.session.declare_publisher(keys.torque_command)
         subscribers = [
             self.session.declare_subscriber(keys.estimate_state, self.inbox.callback(keys.estimate_state)),
-            self.session.declare_subscriber(keys.goal, self.inbox.callback(keys.goal)),
+            self.session.declare_subscriber(keys.goal, self.goals.callback(keys.goal)),
         ]
         token = self.session.liveliness().declare_token(keys.alive(SERVICE))
         heartbeat = HeartbeatPublisher(self.session, keys, SERVICE, self.config.heartbeat.period_s)
@@ -77,14 +81,16 @@ class ControllerService:
                     heartbeat.beat("degraded", f"no estimate/state for {silent_s:.1f} s")
                 else:
                     heartbeat.beat()
+                while (goal := self.goals.get(timeout_s=0.0)) is not None:
+                    try:
+                        self._accept_goal(decode(goal[1], Goal, self.robot.n))
+                    except DecodeError as e:
+                        self.rejects.reject(keys.goal, e)
                 item = self.inbox.get(timeout_s=heartbeat.poll_s)
                 if item is None:
                     continue
                 key, payload = item
                 try:
-                    if key == keys.goal:
-                        self._accept_goal(decode(payload, Goal, self.robot.n))
-                        continue
                     state = decode(payload, StateEstimate, self.robot.n)
                 except DecodeError as e:
                     self.rejects.reject(key, e)
