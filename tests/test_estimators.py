@@ -95,6 +95,21 @@ def test_windowed_slope_on_noiseless_ramp():
     np.testing.assert_array_equal(fit(offsets), np.zeros(3))
 
 
+def test_windowed_slope_uses_the_samples_stamps():
+    # A late, jittery gateway with a dropped sample: the slope against the stamps stays exact, where the
+    # nominal period would scale it by the mean period's error.
+    rng = np.random.default_rng(7)
+    window = 15
+    slopes = np.array([0.8, -2.0])
+    stamps = np.cumsum(H * rng.uniform(0.9, 1.4, size=40))
+    stamps[20:] += 2 * H
+    fit = WindowedSlope(window, H, 2)
+    for k, t in enumerate(stamps):
+        out = fit(1.0 + slopes * t, t)
+        if k >= window - 1:
+            np.testing.assert_allclose(out, slopes, rtol=1e-9)
+
+
 def test_windowed_slope_equals_polyfit_on_noisy_data():
     rng = np.random.default_rng(4)
     window = 15

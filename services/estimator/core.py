@@ -23,7 +23,13 @@ Methods (``EstimatorConfig.method``):
   without a unit payload), so y holds the payload's inertia as well as its weight and the
   estimate stays valid while the arm moves. Every term goes through one 2nd-order Butterworth and
   the derivatives are taken of the filtered momenta. q̇ is the least-squares slope of the
-  measured positions over a short window, so q and u are taken from that window's centre.
+  measured positions over a short window, so q and u are taken from that window's centre. Both
+  the slope and the momenta's derivative use the samples' own stamps, not the nominal period: a
+  real bus gateway runs late and drops cycles (on a loaded 2-core machine the Dynamixel gateway's
+  mean period was 4.37 ms, not 4, with gaps up to 75 ms), and a nominal period then misstates
+  every velocity and acceleration. The mass alone hardly notices (its motion term is small), but
+  the CoM fit, which sees the CoM along gravity only through the motion, absorbed that error:
+  15-30 cm of CoM and −13% and −33% of mass on two recorded runs that give < 1% with stamps.
   Why not the SMO: at rest its sign() turns every count of encoder noise into ±α of injection,
   while this residual carries that noise only through G(q)'s gentle slope and a filtered
   momentum; at rest its estimate is ~20x steadier on the same data (bench/chattering.py), and it
@@ -232,7 +238,7 @@ class MassEstimator:
         window = max(3, round(config.velocity_window_s * rate) // 2 * 2 + 1)
         self.velocity_filter = WindowedSlope(window, sample_period_s, n)
         self.velocity = np.zeros(n)
-        self._window_centre: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=window // 2 + 1)
+        self._window_centre: deque[tuple[np.ndarray, np.ndarray, float]] = deque(maxlen=window // 2 + 1)
         # The CoM from every sample since the grasp, in motion too, without forgetting: at one pose its
         # component along gravity moves no joint, so it is the orientations the grasp frame passes
         # through that pin it down (from rest samples alone, at the start and goal poses, Justina's
@@ -252,6 +258,10 @@ class MassEstimator:
         self.last_change_kg: tuple[float, float] | None = None
         self._change_from: float | None = None
         self.residual_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 8 * n, order=2)
+        # The samples' spacing through the same filter: d/dt of a filtered momentum is its filtered
+        # increment over the filtered increment of time, right whether the gateway keeps its period or not.
+        self.interval_filter = ButterworthLowpass(config.lsq_cutoff_hz, rate, 1, order=2)
+        self._centre_stamp_prev = math.nan
         self.unit_payload_robot = robot.with_payload(Payload(mass_kg=1.0, frame=grasp.frame, com_offset=grasp.offset))
         self._momenta_prev = np.zeros(2 * n)
         self.momentum_observer = GeneralizedMomentumObserver(robot, config.momentum_gain, sample_period_s)
@@ -279,6 +289,8 @@ class MassEstimator:
         # Start the filter in the steady state of an arm at rest held by its own gravity torque.
         self.residual_filter.reset(self._momentum_terms(sample.q, np.zeros(n), self.robot.gravity_torque(sample.q)))
         self._momenta_prev = np.zeros(2 * n)
+        self.interval_filter.reset(np.array([self.h]))
+        self._centre_stamp_prev = math.nan
         self._momentum_ready = False
         self._fault_torque = np.zeros(n)
         self._fault_mass = 0.0
@@ -294,7 +306,7 @@ class MassEstimator:
         self.ekf.predict(tau + self._fault_torque)
         self.ekf.update(sample.q)
         self.smo.update(sample.q, tau, self.h)
-        self.velocity = self.velocity_filter(sample.q)
+        self.velocity = self.velocity_filter(sample.q, sample.stamp_s)
         self._update_stillness()
         method = self.config.method
         if method == "paper":
@@ -304,7 +316,7 @@ class MassEstimator:
         elif method == "momentum":
             tau_o, mass, std, reason = self._momentum_observer_least_squares(sample.q, tau)
         else:
-            tau_o, mass, std, reason = self._momentum_least_squares(sample.q, tau)
+            tau_o, mass, std, reason = self._momentum_least_squares(sample.q, tau, sample.stamp_s)
         if method in ("lsq", "momentum") and self.config.payload_compensation:
             self._update_fault_torque(mass, std, reason)
         publishable = max(self.config.max_relative_std * abs(mass or 0.0), self.config.std_floor_kg)
@@ -376,14 +388,17 @@ class MassEstimator:
         momenta = np.concatenate([mass_matrix @ v, (unit.mass_matrix(q) - mass_matrix) @ v])
         return np.concatenate([static, unit_coriolis, wrench.T.ravel(), momenta])
 
-    def _momentum_least_squares(self, q: np.ndarray, tau: np.ndarray) -> Estimate:
+    def _momentum_least_squares(self, q: np.ndarray, tau: np.ndarray, stamp_s: float) -> Estimate:
         n = self.robot.n
-        # The window's slope is the velocity at its centre: pair it with that sample's q and τ.
-        self._window_centre.append((q, tau))
-        q_centre, tau_centre = self._window_centre[0]
+        # The window's slope is the velocity at its centre: pair it with that sample's q, τ and stamp.
+        self._window_centre.append((q, tau, stamp_s))
+        q_centre, tau_centre, stamp_centre = self._window_centre[0]
+        interval = stamp_centre - self._centre_stamp_prev
+        self._centre_stamp_prev = stamp_centre
+        interval_f = float(self.interval_filter(np.array([interval if interval > 0 else self.h]))[0])
         filtered = self.residual_filter(self._momentum_terms(q_centre, self.velocity, tau_centre))
         momenta = filtered[6 * n :]
-        momenta_rate = (momenta - self._momenta_prev) / self.h
+        momenta_rate = (momenta - self._momenta_prev) / interval_f
         self._momenta_prev = momenta
         tau_o = filtered[:n] + momenta_rate[:n]
         # The payload's inertia per kilogram, at the assumed grasp point: C₁ᵀq̇ − d/dt(M₁q̇).
@@ -420,8 +435,8 @@ class MassEstimator:
 
     def _momentum_observer_least_squares(self, q: np.ndarray, tau: np.ndarray) -> Estimate:
         # The same window-centre pairing as lsq: the slope is the velocity half a window ago.
-        self._window_centre.append((q, tau))
-        q_centre, tau_centre = self._window_centre[0]
+        self._window_centre.append((q, tau, math.nan))
+        q_centre, tau_centre, _ = self._window_centre[0]
         if self.velocity_filter.count < self.velocity_filter.weights.size:
             return np.zeros(self.robot.n), None, math.inf, "settling"
         v = self.velocity

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -67,17 +69,30 @@ class WindowedSlope:
         centred = np.arange(window) - (window - 1) / 2.0
         self.weights = centred / (float(centred @ centred) * sample_period_s)
         self.buffer = np.zeros((window, channels))
+        self.stamps = np.zeros(window)
         self.count = 0
 
     def reset(self) -> None:
         self.buffer[:] = 0.0
+        self.stamps[:] = 0.0
         self.count = 0
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        """Add one sample (channels,); return the slope (channels,), zero until the window fills."""
+    def __call__(self, x: np.ndarray, stamp_s: float | None = None) -> np.ndarray:
+        """Add one sample (channels,); return the slope (channels,), zero until the window fills.
+
+        With ``stamp_s`` the slope is fitted against the samples' own stamps: a gateway that is late by
+        a tenth of its period on average (a loaded machine, a bus cycle that overran), or that drops a
+        sample, would otherwise scale every velocity by the ratio of its true period to the nominal one.
+        """
         self.buffer = np.roll(self.buffer, -1, axis=0)
         self.buffer[-1] = x
+        self.stamps = np.roll(self.stamps, -1)
+        self.stamps[-1] = math.nan if stamp_s is None else stamp_s
         self.count += 1
         if self.count < len(self.weights):
             return np.zeros(self.buffer.shape[1])
-        return self.weights @ self.buffer
+        if stamp_s is None:
+            return self.weights @ self.buffer
+        centred = self.stamps - self.stamps.mean()
+        spread = float(centred @ centred)
+        return centred @ self.buffer / spread if spread > 0 else np.zeros(self.buffer.shape[1])
