@@ -100,6 +100,11 @@ class ZenohSettings(BaseModel):
     listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
     multicast_scouting: bool = Field(default=False, description="Zenoh multicast scouting (off: loopback stays put).")
     connect_timeout_s: float = Field(default=5.0, gt=0, le=600, description="How long to wait for connect, s.")
+    reconnect_max_period_s: float = Field(
+        default=1.0, ge=0.05, le=60,
+        description="Longest wait between attempts to reach a lost router again, s (Zenoh's own default backs "
+        "off to 4 s: that long without commands after a router restart).",
+    )
     tls: TlsSettings | None = Field(default=None, description="TLS, needed by tls/ endpoints; none: plain TCP.")
     user: UserPasswordSettings | None = Field(default=None, description="User/password authentication; none: off.")
 
@@ -149,6 +154,10 @@ def zenoh_config(settings: ZenohSettings, extra: Mapping[str, object] | None = N
     config.insert_json5("listen/endpoints", json.dumps(settings.listen))
     timeout_ms = int(settings.connect_timeout_s * 1000)
     config.insert_json5("connect/timeout_ms", json.dumps(timeout_ms))
+    retry_max_ms = int(settings.reconnect_max_period_s * 1000)
+    config.insert_json5("connect/retry", json.dumps({
+        "period_init_ms": min(250, retry_max_ms), "period_max_ms": retry_max_ms, "period_increase_factor": 2,
+    }))
     if settings.tls is not None:
         tls: dict[str, object] = {
             "root_ca_certificate": str(settings.tls.root_ca_certificate), "enable_mtls": settings.tls.mutual,
