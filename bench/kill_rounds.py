@@ -15,39 +15,28 @@ Restart storms are disabled for the run (every round would otherwise be one).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import signal
-import socket
 import statistics
 import sys
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import msgpack
 import zenoh
 from _common import Column, emit
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from stack_helpers import free_port, plain_session
+
 from deploy.client import SERVICES, StackClient
 from deploy.config import DeploymentConfig
 from deploy.supervisor import Supervisor
 from shared.profiles import load_profile
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _session(port: int) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
 
 
 class Watch(logging.Handler):
@@ -148,7 +137,7 @@ def main() -> None:
     args = parser.parse_args()
     # SIGTERM unwinds like Ctrl-C, so the supervisor still stops its children (they are in their own sessions).
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    port = _free_port()
+    port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     config = DeploymentConfig.model_validate({
         "zenoh": {"connect": [endpoint]},
@@ -159,7 +148,7 @@ def main() -> None:
     logging.getLogger("supervisor").addHandler(watch)
     logging.getLogger("supervisor").setLevel(logging.INFO)
     rows = []
-    with Supervisor(config, log_sink=lambda line: None) as supervisor, _session(port) as session:
+    with Supervisor(config, log_sink=lambda line: None) as supervisor, plain_session(port) as session:
         subscribers = [session.declare_subscriber("armscale/justina/heartbeat/*", watch.on_beat),
                        session.declare_subscriber("armscale/justina/mass", watch.on_report)]
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=60)

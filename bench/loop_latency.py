@@ -64,7 +64,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import sys
 import threading
 import time
@@ -74,6 +73,10 @@ from typing import Any
 
 import numpy as np
 from _common import Column, emit, format_table, json_safe
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from stack_helpers import free_port
 
 from deploy.client import SERVICES, StackClient
 from deploy.config import DeploymentConfig
@@ -103,12 +106,6 @@ GRACE_S = 0.5
 
 # --------------------------------------------------------------------------------------------------
 # One stack run
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _config(port: int, **gateway: Any) -> DeploymentConfig:
@@ -189,7 +186,7 @@ class _Log:
 
 def run_stack(rate_hz: float, mode: str, duration_s: float) -> Capture:
     """Start a stack, close the loop, put the goal, observe ``duration_s`` s, stop the stack."""
-    config = _config(_free_port(), mode=mode, plant={"sample_rate_hz": rate_hz})
+    config = _config(free_port(), mode=mode, plant={"sample_rate_hz": rate_hz})
     keys = Keys(ROBOT)
     states: list[tuple[float, bytes]] = []
     commands: list[tuple[float, bytes]] = []
