@@ -167,6 +167,50 @@ class PayloadChangeDetector:
         return False
 
 
+class _ForgettingNormalEquations:
+    """The sums both recursive fits keep, for k parameters: ΣλᵃΦᵀΦ, ΣλᵃΦᵀτ and Σλᵃ over the samples
+    (age a, λ = exp(−dt / memory)), plus the unweighted ΦᵀΦ and Φᵀτ of the block of ``block_s`` being filled.
+
+    ``A``, ``b`` and ``samples`` are the forgetting sums; ``count`` the samples ever added.
+    """
+
+    def __init__(self, sample_period_s: float, memory_s: float, block_s: float, k: int) -> None:
+        self.forget = math.exp(-sample_period_s / memory_s)
+        self.block_samples = max(1, round(block_s / sample_period_s))
+        self.block_forget = self.forget**self.block_samples
+        self.k = k
+        self.reset()
+
+    def reset(self) -> None:
+        k = self.k
+        self.count = 0
+        self.A = np.zeros((k, k))
+        self.b = np.zeros(k)
+        self.samples = 0.0
+        self.block_A = np.zeros((k, k))
+        self.block_b = np.zeros(k)
+
+    def add(self, tau_o: np.ndarray, phi: np.ndarray) -> bool:
+        """One sample τ_o (n,) against Φ (n, k); True when it completes a block (see :meth:`take_block`)."""
+        lam = self.forget
+        gram = phi.T @ phi
+        moment = phi.T @ tau_o
+        self.samples = lam * self.samples + 1.0
+        self.A = lam * self.A + gram
+        self.b = lam * self.b + moment
+        self.block_A += gram
+        self.block_b += moment
+        self.count += 1
+        return self.count % self.block_samples == 0
+
+    def take_block(self) -> tuple[np.ndarray, np.ndarray]:
+        """The completed block's (ΦᵀΦ, Φᵀτ), and a fresh block to fill."""
+        block = self.block_A, self.block_b
+        self.block_A = np.zeros((self.k, self.k))
+        self.block_b = np.zeros(self.k)
+        return block
+
+
 class RecursiveMassLeastSquares:
     """Exponentially weighted recursive least squares for a scalar mass over samples τ_o,k ≈ m·y_k.
 
@@ -187,23 +231,19 @@ class RecursiveMassLeastSquares:
     """
 
     def __init__(self, sample_period_s: float, memory_s: float, block_s: float = 0.25, columns: int = 1) -> None:
-        self.forget = math.exp(-sample_period_s / memory_s)
-        self.block_samples = max(1, round(block_s / sample_period_s))
-        self.block_forget = self.forget**self.block_samples
+        self._sums = _ForgettingNormalEquations(sample_period_s, memory_s, block_s, columns)
         # Blocks older than this weigh under 1e-6 of the newest and are dropped.
         self.max_blocks = min(math.ceil(memory_s * math.log(1e6) / block_s) + 1, MAX_BLOCKS)
         self.direction = np.zeros(columns)
         self.direction[0] = 1.0
         self.reset()
 
+    @property
+    def count(self) -> int:
+        return self._sums.count
+
     def reset(self) -> None:
-        k = self.direction.size
-        self.count = 0
-        self._A = np.zeros((k, k))
-        self._b = np.zeros(k)
-        self._samples = 0.0
-        self._block_A = np.zeros((k, k))
-        self._block_b = np.zeros(k)
+        self._sums.reset()
         self._blocks: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.max_blocks)
         self._block_stats: tuple[float, float, float, float] | None = None
 
@@ -218,35 +258,26 @@ class RecursiveMassLeastSquares:
 
     @property
     def mass_kg(self) -> float:
-        yy = self._yy(self._A)
-        return float(self.direction @ self._b) / yy if yy > 0 else math.nan
+        yy = self._yy(self._sums.A)
+        return float(self.direction @ self._sums.b) / yy if yy > 0 else math.nan
 
     @property
     def mean_regressor_norm(self) -> float:
         """RMS of ‖y‖ over the weighted samples: how well the data pins the mass down, N·m/kg."""
-        return math.sqrt(max(self._yy(self._A), 0.0) / self._samples) if self._samples > 0 else 0.0
+        sums = self._sums
+        return math.sqrt(max(self._yy(sums.A), 0.0) / sums.samples) if sums.samples > 0 else 0.0
 
     def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> float | None:
         """Add one sample, y (n,) or Φ (n, k); returns the mass of the block it completed, if it completed one."""
-        lam = self.forget
-        phi = regressor.reshape(tau_o.size, -1)
-        gram = phi.T @ phi
-        moment = phi.T @ tau_o
-        self._samples = lam * self._samples + 1.0
-        self._A = lam * self._A + gram
-        self._b = lam * self._b + moment
-        self._block_A += gram
-        self._block_b += moment
-        self.count += 1
-        block_yy = self._yy(self._block_A)
-        if self.count % self.block_samples != 0 or block_yy <= 0:
+        if not self._sums.add(tau_o, regressor.reshape(tau_o.size, -1)):
             return None
-        block_mass = float(self.direction @ self._block_b) / block_yy
-        self._blocks.append((self._block_A.copy(), self._block_b.copy()))
+        block_yy = self._yy(self._sums.block_A)
+        if block_yy <= 0:  # nothing to weigh yet: the block goes on filling
+            return None
+        block_A, block_b = self._sums.take_block()
+        self._blocks.append((block_A, block_b))
         self._block_stats = None
-        self._block_A[:] = 0.0
-        self._block_b[:] = 0.0
-        return block_mass
+        return float(self.direction @ block_b) / block_yy
 
     def _stats(self) -> tuple[float, float, float, float]:
         """Σλᵃw_b, Σλ²ᵃw_b², Σλᵃw_b·m_b, Σλᵃw_b·m_b² over the blocks (age a, weight w_b = the block's yᵀy)."""
@@ -257,8 +288,9 @@ class RecursiveMassLeastSquares:
                 w = self.direction
                 yy = np.einsum("i,bij,j->b", w, np.stack([A for A, _ in self._blocks]), w)
                 masses = np.stack([b for _, b in self._blocks]) @ w / yy
-                weights = yy * self.block_forget ** np.arange(len(self._blocks) - 1, -1, -1)
-                decay2 = self.block_forget ** (2 * np.arange(len(self._blocks) - 1, -1, -1))
+                block_forget = self._sums.block_forget
+                weights = yy * block_forget ** np.arange(len(self._blocks) - 1, -1, -1)
+                decay2 = block_forget ** (2 * np.arange(len(self._blocks) - 1, -1, -1))
                 self._block_stats = (float(weights.sum()), float((decay2 * yy**2).sum()),
                                      float((weights * masses).sum()), float((weights * masses**2).sum()))
         return self._block_stats
@@ -290,20 +322,17 @@ class RecursivePayloadLeastSquares:
 
     def __init__(self, sample_period_s: float, memory_s: float, prior_com: np.ndarray,
                  block_s: float = 0.25, prior_weight: float = 0.25) -> None:
-        self.forget = math.exp(-sample_period_s / memory_s)
-        self.block_samples = max(1, round(block_s / sample_period_s))
-        self.block_forget = self.forget**self.block_samples
+        self._sums = _ForgettingNormalEquations(sample_period_s, memory_s, block_s, 4)
         self.prior = np.hstack([-np.asarray(prior_com, dtype=float).reshape(3, 1), np.eye(3)])
         self.prior_weight = prior_weight
         self.reset()
 
+    @property
+    def count(self) -> int:
+        return self._sums.count
+
     def reset(self) -> None:
-        self.count = 0
-        self._A = np.zeros((4, 4))
-        self._b = np.zeros(4)
-        self._samples = 0.0
-        self._block_A = np.zeros((4, 4))
-        self._block_b = np.zeros(4)
+        self._sums.reset()
         self._blocks = 0
         self._bw = 0.0
         self._bw2 = 0.0
@@ -315,13 +344,14 @@ class RecursivePayloadLeastSquares:
             return np.full(4, math.nan)
         # The prior is worth ``prior_weight`` blocks of data, whatever the amount of data: it decides
         # the unobservable direction and fades from the observable ones as data accumulates.
-        per_block = np.trace(A) / 4.0 / samples * self.block_samples
+        per_block = np.trace(A) / 4.0 / samples * self._sums.block_samples
         return np.linalg.solve(A + self.prior_weight * per_block * self.prior.T @ self.prior, b)
 
     @property
     def theta(self) -> np.ndarray:
         """(m kg, m·c kg·m) (4,)."""
-        return self._solve(self._A, self._b, self._samples)
+        sums = self._sums
+        return self._solve(sums.A, sums.b, sums.samples)
 
     @property
     def mass_kg(self) -> float:
@@ -329,24 +359,14 @@ class RecursivePayloadLeastSquares:
 
     def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
         """Add one sample, τ_o (n,) N·m against Φ (n, 4)."""
-        lam = self.forget
-        gram = regressor.T @ regressor
-        moment = regressor.T @ tau_o
-        self._samples = lam * self._samples + 1.0
-        self._A = lam * self._A + gram
-        self._b = lam * self._b + moment
-        self._block_A += gram
-        self._block_b += moment
-        self.count += 1
-        if self.count % self.block_samples != 0:
+        if not self._sums.add(tau_o, regressor):
             return
-        weight = float(np.trace(self._block_A))
-        theta = self._solve(self._block_A, self._block_b, float(self.block_samples))
-        self._block_A = np.zeros((4, 4))
-        self._block_b = np.zeros(4)
+        block_A, block_b = self._sums.take_block()
+        weight = float(np.trace(block_A))
+        theta = self._solve(block_A, block_b, float(self._sums.block_samples))
         if weight <= 0 or not np.all(np.isfinite(theta)):
             return
-        lam_b = self.block_forget
+        lam_b = self._sums.block_forget
         self._bw = lam_b * self._bw + weight
         self._bw2 = lam_b * lam_b * self._bw2 + weight**2
         self._bwt = lam_b * self._bwt + weight * theta
