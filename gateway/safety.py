@@ -35,9 +35,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from shared.robot_model import RobotModel
 from shared.schemas.command import TorqueCommand
+from shared.schemas.joint_state import SAFE_REASON_MAX_CHARS, GatewayState
 
 SafeState = Literal["hold", "damp", "torque_off"]
-GatewayState = Literal["active", "hold", "damp", "torque_off"]
 
 #: Published samples remembered for matching commands: a command older than this many samples is stale
 #: anyway (command_max_age_s is at most 1 s, and sample rates are at most 10 kHz).
@@ -244,28 +244,33 @@ class SafetyLayer:
         """The torque for the interval that starts at sample time ``now``, at measured ``q``, ``v``."""
         command = self._command
         config = self.config
-        safe_tau = self._safe_torque(q, v)
         # The interval decided now ends at now + dt: a command whose watchdog would run out before then is
         # not applied at all, so none is ever applied past it. The watchdog counts from the sample the command
         # answers, not from its arrival: a late command buys no extra time.
         end = now + self.dt
         if command is None:
-            wish = safe_tau
+            wish = self._safe_torque(q, v)
         elif end - command.answers_stamp > config.watchdog_timeout_s + _STAMP_TOLERANCE_S:
             self._command = None
             self._enter_safe("watchdog", f"watchdog: no valid command for {config.watchdog_timeout_s * 1e3:.0f} ms")
-            wish = safe_tau
+            wish = self._safe_torque(q, v)
         else:
             if self._state != "active":
                 self._state, self._reason, self._ramp_start = "active", "following commands", now
             wish = np.asarray(command.tau, dtype=float)
             if self._ramp_start is not None:
                 blend = 1.0 if config.ramp_in_s == 0 else min((end - self._ramp_start) / config.ramp_in_s, 1.0)
+                safe_tau = self._safe_torque(q, v)
                 wish = safe_tau + blend * (wish - safe_tau)
                 if blend >= 1.0:
                     self._ramp_start = None
             self.applied_commands += 1
         return SafetyDecision(self.limiter.limit(wish, q, v), self._state, self._reason)
+
+    def published_state(self) -> dict[str, str]:
+        """``joint_state``'s ``safe_state`` and ``safe_reason`` (empty while active, cut to the schema's bound)."""
+        active = self._state == "active"
+        return {"safe_state": self._state, "safe_reason": "" if active else self._reason[:SAFE_REASON_MAX_CHARS]}
 
     def counts(self) -> dict[str, int]:
         """Every rejection, safe-state entry and clamp so far, by reason, for logs and health."""

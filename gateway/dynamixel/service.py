@@ -136,10 +136,8 @@ class DynamixelGateway:
                 self.arm.state = Lifecycle.ERROR
                 return
             self.safety.published(self.seq, stamp)
-            state = self.safety.state
             publisher.put(encode(JointState(stamp=stamp, seq=self.seq, q=q.tolist(), tau=tau.tolist(),
-                                            safe_state=state,
-                                            safe_reason="" if state == "active" else self.safety.reason[:120])))
+                                            **self.safety.published_state())))
             self._drain(self.seq, stamp, until=cycle_start + ANSWER_WAIT * self.period)
             decision = self.safety.decide(stamp, q, v)
             if decision.state != self._logged_state:

@@ -101,9 +101,8 @@ class SimGateway:
 
     def _joint_state(self, sample: JointSample) -> JointState:
         """The sample, with the state that was in force over the interval its ``tau`` was applied."""
-        state, reason = self.safety.state, self.safety.reason
         return JointState(stamp=sample.stamp_s, seq=sample.seq, q=sample.q.tolist(), tau=sample.tau_applied.tolist(),
-                          safe_state=state, safe_reason="" if state == "active" else reason[:120])
+                          **self.safety.published_state())
 
     def _drain(self, until: float, sample: JointSample) -> None:
         """Handle messages until the wall-clock time ``until``."""

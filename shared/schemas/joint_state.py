@@ -8,6 +8,9 @@ from pydantic import Field, field_validator
 
 from shared.schemas.base import WireMessage, check_joint_count, joint_field
 
+GatewayState = Literal["active", "hold", "damp", "torque_off"]
+SAFE_REASON_MAX_CHARS = 120
+
 
 class JointState(WireMessage):
     """One gateway sample, published at the sample rate (250 Hz by default)."""
@@ -20,11 +23,12 @@ class JointState(WireMessage):
         "Torque actually applied during the interval that ends at this sample (after clamping and "
         "quantization; Present Current on Dynamixel), N·m."
     )
-    safe_state: Literal["active", "hold", "damp", "torque_off"] = Field(
+    safe_state: GatewayState = Field(
         default="active", description="Whether the gateway follows commands (active) or holds the arm itself."
     )
     safe_reason: str = Field(
-        default="", max_length=120, description="Why the gateway is in its safe state (empty while active)."
+        default="", max_length=SAFE_REASON_MAX_CHARS,
+        description="Why the gateway is in its safe state (empty while active).",
     )
 
     _lengths = field_validator("q", "tau")(check_joint_count)
