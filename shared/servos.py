@@ -3,7 +3,7 @@
 One TOML file per servo in ``shared/actuators/<servo>.toml``: a ``[drive]`` table (nominal torque
 constant and Present Current unit, from the maker's manual) and one table per friction model
 ``m1`` … ``m6`` (parameters identified by Rhoban/bam, arXiv 2410.08650; each file says where from).
-The models themselves (what the parameters mean) are :mod:`armscale.gateway.sim.actuators`.
+The models themselves (what the parameters mean) are :mod:`armscale.shared.friction`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ _NM = "N·m"
 class FrictionParams(BaseModel):
     """One identified set, with BAM's parameter names; a term the model lacks stays 0.
 
-    Which terms a model uses is :data:`armscale.gateway.sim.actuators.MODEL_TERMS`; ``kt`` and ``R``
+    Which terms a model uses is :data:`armscale.shared.friction.MODEL_TERMS`; ``kt`` and ``R``
     are BAM's voltage-model constants, kept as published though the plant drives current directly.
     """
 

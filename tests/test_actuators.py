@@ -5,15 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from armscale.gateway.sim.actuators import (
-    MODEL_TERMS,
-    ActuatorConfig,
-    CurrentSensor,
-    FrictionBudget,
-    JointActuators,
-    TorqueConstants,
-)
+from armscale.gateway.sim.actuators import ActuatorConfig, CurrentSensor, JointActuators, TorqueConstants
 from armscale.gateway.sim.plant import PlantConfig, SimulatedArm, profile_plant_config
+from armscale.shared.friction import MODEL_TERMS, FrictionBudget
 from armscale.shared.profiles import ProfileError, load_profile, load_robot
 from armscale.shared.servos import FRICTION_MODELS, ServoError, load_servo, shipped_servos
 

@@ -3,20 +3,8 @@
 Each joint's servo is a few small parts, built from the data in ``shared/actuators/`` and the
 plant's :class:`ActuatorConfig`:
 
-* :class:`FrictionBudget` — the most friction torque the gearbox can give now, BAM's models m1–m6
-  (Duclusaud, Passault et al., arXiv 2410.08650, written here from their equations). With motor
-  torque τ_m, external torque τ_e (what the links put on the joint, same sign convention: at rest
-  τ_m + τ_e = 0), velocity q̇ and the Stribeck factor s = exp(−|q̇/q̇_s|^α), the budget is
-
-      τ_f = f_c + s·f_s                                   (m1: no s term; m2: with it)
-          + k·|τ_e − τ_m| + s·k_s·|τ_e − τ_m|             (m3; m4 adds the static share)
-          + |k_e·τ_e − k_m·τ_m| + s·|k_es·τ_e − k_ms·τ_m|   (m5, m6 instead: directional)
-          + s·[τ_m·τ_e < 0]·( [|τ_e| < |τ_m|]·q_e·τ_e² + [|τ_e| > |τ_m|]·q_m·τ_m² )   (m6 only)
-          + b·|q̇|                                         (viscous, inside the budget as in BAM)
-
-  (m6's quadratic pairing — external coefficient with |τ_e|² while the motor drives, and the other
-  way round — is as BAM's published fit uses it, so that its parameters mean what they were fitted
-  for). The plant applies the stopping torque clipped to ±τ_f; see :mod:`~armscale.gateway.sim.plant`.
+* :class:`~armscale.shared.friction.FrictionBudget` — the most friction torque the gearbox can give now, BAM's models
+  m1–m6; the plant applies the stopping torque clipped to ±τ_f (see :mod:`~armscale.gateway.sim.plant`).
 * armature — rotor inertia, handed to Pinocchio as ``model.armature`` so the dynamics stay Pinocchio's;
 * :class:`TorqueConstants` — the true torque per nominal torque, ``1 + U(−spread, spread)`` per joint;
 * :class:`CurrentSensor` — Present Current: the drive's current in counts of the servo's unit, plus
@@ -25,36 +13,15 @@ plant's :class:`ActuatorConfig`:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from armscale.shared.servos import FRICTION_MODELS, FrictionParams, ServoError, load_servo
+from armscale.shared.friction import FrictionBudget
+from armscale.shared.servos import ServoError, load_servo
 
 ActuatorSetName = Literal["ideal", "m1", "m2", "m3", "m4", "m5", "m6"]
-
-
-@dataclass(frozen=True)
-class ModelTerms:
-    """Which terms of the budget a BAM model has."""
-
-    stribeck: bool
-    load_dependent: bool
-    directional: bool
-    quadratic: bool
-
-
-MODEL_TERMS: dict[str, ModelTerms] = {
-    "m1": ModelTerms(stribeck=False, load_dependent=False, directional=False, quadratic=False),
-    "m2": ModelTerms(stribeck=True, load_dependent=False, directional=False, quadratic=False),
-    "m3": ModelTerms(stribeck=False, load_dependent=True, directional=False, quadratic=False),
-    "m4": ModelTerms(stribeck=True, load_dependent=True, directional=False, quadratic=False),
-    "m5": ModelTerms(stribeck=True, load_dependent=True, directional=True, quadratic=False),
-    "m6": ModelTerms(stribeck=True, load_dependent=True, directional=True, quadratic=True),
-}
-assert tuple(MODEL_TERMS) == FRICTION_MODELS
 
 
 class ActuatorConfig(BaseModel):
@@ -74,50 +41,6 @@ class ActuatorConfig(BaseModel):
         default=2, ge=0, le=1000, description="Uniform integer noise on Present Current, ±counts (an assumption)."
     )
     seed: int = Field(default=0, ge=0, description="Seed of the torque constants and the current noise.")
-
-
-class FrictionBudget:
-    """τ_f(τ_m, τ_e, q̇) (n,) N·m for n joints, each with its own parameter set of one model."""
-
-    def __init__(self, model: str, params: list[FrictionParams], scale: float = 1.0) -> None:
-        self.terms = MODEL_TERMS[model]
-
-        def column(name: str) -> np.ndarray:
-            return np.array([getattr(p, name) for p in params], dtype=float)
-
-        self.base = scale * column("friction_base")
-        self.stribeck = scale * column("friction_stribeck")
-        self.load = scale * column("load_friction_base")
-        self.load_stribeck = scale * column("load_friction_stribeck")
-        self.motor = scale * column("load_friction_motor")
-        self.external = scale * column("load_friction_external")
-        self.motor_stribeck = scale * column("load_friction_motor_stribeck")
-        self.external_stribeck = scale * column("load_friction_external_stribeck")
-        self.motor_quad = scale * column("load_friction_motor_quad")
-        self.external_quad = scale * column("load_friction_external_quad")
-        self.viscous = scale * column("friction_viscous")
-        self.v_stribeck = column("dtheta_stribeck")
-        self.alpha = column("alpha")
-
-    def __call__(self, tau_motor: np.ndarray, tau_external: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """The budget (n,) N·m ≥ 0 for motor and external torques (n,) N·m at velocity ``v`` (n,) rad/s."""
-        t = self.terms
-        budget = self.base + self.viscous * np.abs(v)
-        s = np.exp(-np.abs(v / self.v_stribeck) ** self.alpha) if t.stribeck else np.zeros_like(v)
-        budget = budget + s * self.stribeck
-        if t.directional:
-            budget = budget + np.abs(self.external * tau_external - self.motor * tau_motor)
-            budget = budget + s * np.abs(self.external_stribeck * tau_external - self.motor_stribeck * tau_motor)
-        elif t.load_dependent:
-            gearbox = np.abs(tau_external - tau_motor)
-            budget = budget + (self.load + s * self.load_stribeck) * gearbox
-        if t.quadratic:
-            opposed = np.sign(tau_external) != np.sign(tau_motor)
-            motor_drives = np.abs(tau_external) < np.abs(tau_motor)
-            load_drives = np.abs(tau_external) > np.abs(tau_motor)
-            quad = motor_drives * self.external_quad * tau_external**2 + load_drives * self.motor_quad * tau_motor**2
-            budget = budget + s * opposed * quad
-        return budget
 
 
 class TorqueConstants:
