@@ -65,6 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
                             "±10%% and Present Current's resolution and noise")
     servo.add_argument("--friction-scale", type=float, default=1.0, metavar="S",
                        help="every friction term of the servos times S (default 1; needs --actuators m1..m6)")
+    servo.add_argument("--friction-bounds", choices=["none", *FRICTION_MODELS], metavar="MODEL",
+                       help="the friction model the estimator bounds the mass with (default: --actuators' model, "
+                            "none for ideal); 'none' shows an estimator that ignores the friction")
+    servo.add_argument("--believed-mass", type=float, default=0.0, metavar="KG",
+                       help="the mass the controller compensates until the estimator is confident of one "
+                            "(default 0): a stale belief the estimate must not hand back")
     out = sim.add_argument_group("output")
     out.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
     out.add_argument("--plot", type=Path, metavar="FILE.png", help="write the paper's figures to a PNG")
@@ -201,7 +207,8 @@ def _simulate(args: argparse.Namespace) -> int:
             param_error=args.param_error,
             tare=args.tare,
             payload_changes=_payload_changes(args),
-            estimator={"method": args.method},
+            estimator={"method": args.method, "friction": {"model": _friction_bounds(args)}},
+            believed_mass_kg=args.believed_mass,
             plant={"actuators": {"set": args.actuators, "friction_scale": args.friction_scale}},
         )
         prepare(config)
@@ -223,6 +230,12 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.json:
         sys.stdout.write(json.dumps(result.summary) + "\n")
     return 0
+
+
+def _friction_bounds(args: argparse.Namespace) -> str:
+    if args.friction_bounds is not None:
+        return str(args.friction_bounds)
+    return "none" if args.actuators == "ideal" else str(args.actuators)
 
 
 def _up(args: argparse.Namespace) -> int:
@@ -448,6 +461,12 @@ def _human_summary(summary: dict[str, object]) -> str:
         f"  settled (±2%)   {fmt(summary['settle_time_s'], ' s after rest', 2)}",
         f"  overshoot       {fmt(summary['overshoot_pct'], '%', 1)}",
     ]
+    lines.append(f"  report          {summary['report_state']} ({summary['final_reason']})")
+    if "low_kg" in summary:
+        high = summary.get("high_kg")
+        top = "unbounded" if high is None else fmt(high, " kg")
+        lines.append(f"  friction bounds {fmt(summary['low_kg'])} … {top}  (the masses servo model "
+                     f"{summary['friction_bounds']}'s friction leaves possible)")
     if summary.get("catalog_match") is not None:
         probability = fmt(summary.get("catalog_probability"), "", 2)
         lines.append(f"  catalog match   {summary['catalog_match']} (p = {probability})")

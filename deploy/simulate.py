@@ -23,6 +23,7 @@ from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.reporter.reporter import Reporter, ReporterConfig
 from armscale.shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
 from armscale.shared.robot_model import RobotModel
+from armscale.shared.schemas.report import MassReport
 
 STOP_BAND_RAD = 0.005
 """rad: the arm is at rest once every true joint position stays within this of its final value (the mean
@@ -62,6 +63,11 @@ class SimulationConfig(BaseModel):
     )
     tare: bool = Field(
         default=False, description="Tare first: the same run with an empty gripper, whose residual is then subtracted."
+    )
+    believed_mass_kg: float = Field(
+        default=0.0, ge=0, le=100,
+        description="The mass the controller compensates until the estimator is confident of one, kg: a stale "
+        "belief (a wrong catalog entry, a restart) that the estimate must not simply hand back.",
     )
     plant: PlantConfig = Field(default_factory=PlantConfig, description="Plant sampling and sensors.")
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="Estimator settings.")
@@ -143,7 +149,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
     grasp = profile.grasp_point()
     estimator = MassEstimator(
         nominal, profile.smo_lambda, profile.smo_alpha, grasp, config.estimator, plant.dt, goal,
-        tare=None if tare is None else TareCorrection(nominal, tare),
+        tare=None if tare is None else TareCorrection(nominal, tare), servos=profile.servos,
     )
     if record_tare:
         estimator.start_tare()
@@ -164,7 +170,8 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
         while changes and sample.stamp_s >= changes[0][0]:
             plant.set_payload(payload.model_copy(update={"mass_kg": changes.pop(0)[1]}))
         q_d, v_d, _ = trajectory.sample(sample.stamp_s)
-        command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d, tick.confident_mass_kg)
+        believed = tick.confident_mass_kg or config.believed_mass_kg
+        command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d, believed)
         sample = plant.step(limiter.limit(command.tau, sample.q, plant.velocity_reading()))
         tick = estimator.update(sample)
         trace.t.append(sample.stamp_s)
@@ -214,8 +221,24 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
         # Only off the ideal plant, so that the ideal summary stays what it always was.
         summary.update(actuators=plant.servos.set, friction_scale=config.plant.actuators.friction_scale,
                        torque_constant_gain=[round(float(g), 4) for g in plant.servos.torque_constants.gain])
+    if estimator.band is not None:
+        bounds = tick.wire_bounds()
+        summary.update(friction_bounds=config.estimator.friction.model,
+                       low_kg=_round(bounds["low_kg"]), high_kg=_round(bounds["high_kg"]),
+                       covers_truth=_covers(report, final_mass, bounds))
     recorded = estimator.finish_tare(profile.name) if record_tare else None
     return SimulationResult(config, profile, trace, summary, recorded)
+
+
+def _covers(report: MassReport, true_mass: float, bounds: dict[str, float | None]) -> bool | None:
+    """Whether the final report holds the true mass: a settled one within its ±2σ, any other in the friction's
+    bounds."""
+    if report.state == "settled" and report.mass_kg is not None:
+        return abs(report.mass_kg - true_mass) <= 2.0 * (report.std_kg or 0.0)
+    low, high = bounds["low_kg"], bounds["high_kg"]
+    if low is None:
+        return None
+    return low <= true_mass <= (math.inf if high is None else high)
 
 
 def _com_summary(tick: EstimatorTick, true_offset: np.ndarray) -> dict[str, object]:

@@ -11,7 +11,34 @@ from armscale.services.estimator.ekf import EKFConfig
 from armscale.services.estimator.smo import SMOConfig
 
 Method = Literal["lsq", "smo", "paper", "momentum"]
+FrictionModel = Literal["none", "m1", "m2", "m3", "m4", "m5", "m6"]
 """The mass methods (services/estimator/methods/), by the name ``method`` takes."""
+
+
+class FrictionBoundsConfig(BaseModel):
+    """``[estimator.friction]``: what the estimator assumes of the servos' gearbox friction (friction_band.py)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    model: FrictionModel = Field(
+        default="none",
+        description="BAM friction model whose budget bounds the mass ('m1' … 'm6', data in shared/actuators/), or "
+        "'none' for torque sources. With one, a mass is published only where the friction leaves it no wider "
+        "than its σ allows; otherwise the estimate says friction_band and gives the bounds.",
+    )
+    servos: list[str] | None = Field(
+        default=None, description="Servo per joint (shared/actuators/ names); default: the robot profile's."
+    )
+    torque_constant_uncertainty: float = Field(
+        default=0.10, ge=0, lt=1,
+        description="δ: how far each servo's true torque constant may be from its datasheet value, relative.",
+    )
+    friction_uncertainty: float = Field(
+        default=0.25, ge=0, le=10, description="ε: how far a servo's friction budget may exceed BAM's, relative."
+    )
+    com_radius_m: float = Field(
+        default=0.05, ge=0, le=1, description="How far the object's CoM may be from the assumed grasp point, m."
+    )
 
 
 class EstimatorConfig(BaseModel):
@@ -28,6 +55,9 @@ class EstimatorConfig(BaseModel):
         "run it. Off, those methods save its forward dynamics every sample.",
     )
     ekf: EKFConfig = Field(default_factory=EKFConfig, description="Extended Kalman filter.")
+    friction: FrictionBoundsConfig = Field(
+        default_factory=FrictionBoundsConfig, description="Bounds on the mass from the servos' gearbox friction."
+    )
     payload_compensation: bool = Field(
         default=True,
         description="lsq/momentum: the EKF's model adds the confident payload's weight m̂·J_cᵀg to u, and the "

@@ -24,9 +24,10 @@ import numpy as np
 
 from armscale.services.estimator.config import EstimatorConfig
 from armscale.services.estimator.ekf import ExtendedKalmanFilter
+from armscale.services.estimator.friction_band import FrictionBand, MassBounds
 from armscale.services.estimator.lowpass import WindowedSlope
 from armscale.services.estimator.methods import REGISTRY
-from armscale.services.estimator.methods.base import MethodSetup, Signals
+from armscale.services.estimator.methods.base import Estimate, MethodSetup, Signals
 from armscale.services.estimator.methods.paper import PaperMethod
 from armscale.services.estimator.methods.tracking import PayloadTracker
 from armscale.services.estimator.smo import SuperTwistingObserver
@@ -54,7 +55,10 @@ class EstimatorTick:
         std_kg: its standard deviation, kg (inf when unknown).
         reason: why the estimate is what it is: ``still`` or ``moving`` (valid), ``settling`` (not
             enough data yet), ``uncertain`` (σ too large to publish), ``ill_conditioned`` (the
-            object's weight hardly loads the joints), ``speed_gate`` or ``theta_threshold`` (paper).
+            object's weight hardly loads the joints), ``speed_gate`` or ``theta_threshold`` (paper),
+            ``friction_band`` (the servos' friction leaves the mass anywhere in ``bounds``, wider than a
+            publishable σ), ``friction_mismatch`` (no mass inside the friction's bounds explains the torques:
+            the servos or their model are not what ``[estimator.friction]`` says).
         confident_mass_kg: the last estimate taken with the arm still whose σ was within 20% of it
             (0 before any), kg: what the EKF's model and the controller's gravity compensation
             assume the arm carries.
@@ -63,6 +67,7 @@ class EstimatorTick:
             0.25 s after a detection, until a whole block of new data gives the mass after.
         com_offset_m, com_std_m: the fitted CoM in the grasp frame and its σ (3,) m, with
             ``estimate_com``; None otherwise.
+        bounds: the masses the servos' friction leaves possible (``[estimator.friction]``), or None.
     """
 
     stamp_s: float
@@ -79,6 +84,7 @@ class EstimatorTick:
     last_change_kg: tuple[float, float] | None = None
     com_offset_m: np.ndarray | None = None
     com_std_m: np.ndarray | None = None
+    bounds: MassBounds | None = None
 
     def mass_estimate(self, seq: int, method: str) -> MassEstimate:
         """The ``estimate/mass`` message of this tick, for the sample numbered ``seq``, by ``method``."""
@@ -88,8 +94,16 @@ class EstimatorTick:
             std_kg=self.std_kg if math.isfinite(self.std_kg) else None, reason=self.reason, method=method,
             payload_changes=self.payload_changes,
             change_from_kg=None if change is None else change[0], change_to_kg=None if change is None else change[1],
-            **self.wire_com(),
+            **self.wire_bounds(), **self.wire_com(),
         )
+
+    def wire_bounds(self) -> dict[str, float | None]:
+        """MassEstimate's low_kg and high_kg: null without a friction model, high null while unbounded."""
+        bounds = self.bounds
+        if bounds is None or bounds.empty:
+            return {"low_kg": None, "high_kg": None}
+        high = bounds.high_kg if bounds.high_kg <= 100 else None
+        return {"low_kg": min(bounds.low_kg, 100.0), "high_kg": high}
 
     def wire_com(self) -> dict[str, list[float] | None]:
         """MassEstimate's com_offset_m and com_std_m: None while not finite or beyond COM_LIMIT_M (a fit of an
@@ -112,6 +126,7 @@ class MassEstimator:
         sample_period_s: the gateway's sample period, s.
         reference_pose: pose at which the paper's joint is chosen (the grasp pose), rad.
         tare: the empty arm's residual to subtract (lsq, momentum), from :meth:`finish_tare` or a file.
+        servos: each joint's servo (the robot profile's), for ``config.friction`` when it names none.
 
     Attributes:
         smo: the super-twisting observer, or None where nothing reads it.
@@ -128,6 +143,7 @@ class MassEstimator:
         sample_period_s: float,
         reference_pose: np.ndarray,
         tare: TareCorrection | None = None,
+        servos: list[str] | None = None,
     ) -> None:
         self.robot = robot
         self.tare = tare
@@ -158,6 +174,19 @@ class MassEstimator:
         self.method = method(MethodSetup(robot, grasp, config, sample_period_s, reference_pose, self.smo))
         self._fault_torque = np.zeros(n)
         self._still = False
+        self.band = self._friction_band(config, servos)
+        self._changes_seen = 0
+
+    def _friction_band(self, config: EstimatorConfig, profile_servos: list[str] | None) -> FrictionBand | None:
+        friction = config.friction
+        if friction.model == "none":
+            return None
+        servos = friction.servos if friction.servos is not None else profile_servos
+        if servos is None:
+            raise ValueError(f"[estimator.friction] model {friction.model} needs each joint's servo, and neither it "
+                             "nor the robot profile names them")
+        return FrictionBand(self.robot, self.grasp, servos, friction.model, friction.torque_constant_uncertainty,
+                            friction.friction_uncertainty, friction.com_radius_m, self.h)
 
     @property
     def paper_joint(self) -> int | None:
@@ -181,6 +210,8 @@ class MassEstimator:
         if self.method.tracker is not None and not resume:
             self.method.tracker.reset()
         self.method.reset(sample, self.tare, resume)
+        if self.band is not None and not resume:
+            self.band.reset()
         self._fault_torque = np.zeros(n)
         self._still = False
         return EstimatorTick(
@@ -204,18 +235,51 @@ class MassEstimator:
             self.tare, self.tare_recorder,
         ))
         tracker = self.method.tracker
+        if self.band is not None:
+            estimate = self._bounded(estimate, sample)
         if tracker is not None and self.config.payload_compensation:
             tracker.hold(estimate)
             self._update_fault_torque(tracker)
         tau_o, mass, std, reason = estimate
         publishable = max(self.config.max_relative_std * abs(mass or 0.0), self.config.std_floor_kg)
-        if self.method.has_std and mass is not None and std > publishable:
-            mass, reason = None, "uncertain"
+        if (self.method.has_std or self.band is not None) and mass is not None and std > publishable:
+            mass, reason = None, "uncertain" if reason != "friction_band" else reason
         # A method without a tracker holds nothing and detects no change: the tick's defaults.
         fit = () if tracker is None else (tracker.held_kg, tracker.changes, tracker.last_change_kg, *tracker.com())
         return EstimatorTick(
-            sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), *self._smo_state(), tau_o, mass, std, reason, *fit
+            sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), *self._smo_state(), tau_o, mass, std, reason, *fit,
+            bounds=None if self.band is None else self.band.bounds,
         )
+
+    def _bounded(self, estimate: Estimate, sample: JointSample) -> Estimate:
+        """The method's estimate held to the friction's bounds, its σ widened to cover them.
+
+        m̂ is clipped into [low, high] and σ raised to half the larger distance to either bound, so that
+        m̂ ± 2σ spans every mass the friction allows: the estimate is then published (``still``) only where
+        the bounds are as narrow as a publishable σ. In motion the bounds say nothing (friction's sign
+        follows the motion, which this rest model does not use), so no mass is given there at all.
+        """
+        band = self.band
+        assert band is not None
+        tracker = self.method.tracker
+        if tracker is not None and tracker.changes != self._changes_seen:
+            self._changes_seen = tracker.changes
+            band.reset()  # a grasp or release: the bounds were for what the gripper held before
+        band.add(sample.q, sample.tau_applied, self._still)
+        tau_o, mass, std, reason = estimate
+        bounds = band.bounds
+        if reason != "still":
+            return Estimate(tau_o, None, math.inf, reason)
+        if bounds is None:
+            return Estimate(tau_o, None, math.inf, "settling")
+        if bounds.empty:
+            return Estimate(tau_o, None, math.inf, "friction_mismatch")
+        centre = 0.5 * (bounds.low_kg + bounds.high_kg) if mass is None else mass
+        clipped = min(max(centre, bounds.low_kg), bounds.high_kg)
+        spread = 0.5 * max(clipped - bounds.low_kg, bounds.high_kg - clipped)
+        if spread <= (std if math.isfinite(std) else 0.0):
+            return Estimate(tau_o, clipped, std, reason)
+        return Estimate(tau_o, clipped, spread, "friction_band")
 
     def start_tare(self) -> None:
         """Record the empty arm's residual while it is still (lsq, momentum), with no tare applied."""

@@ -55,7 +55,7 @@ class EstimatorService:
         self.keys = context.keys
         self.estimator = MassEstimator(
             robot, profile.smo_lambda, profile.smo_alpha, profile.grasp_point(),
-            config, 1.0 / context.sample_rate_hz, np.array(profile.grasp_pose),
+            config, 1.0 / context.sample_rate_hz, np.array(profile.grasp_pose), servos=profile.servos,
         )
         self.inbox = Inbox(maxsize=64)
         self.rejects = RejectCounter(self.log)

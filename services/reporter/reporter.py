@@ -5,6 +5,8 @@ States:
 * ``settled``: the arm is still and, over the last ``settle_window_s``, every estimate stayed within
   2σ (σ the newest estimate's, floored at 1 g) of the window's mean. The value is the newest.
 * ``no_object``: settled at a mass within max(no_object_kg, 3σ) of zero.
+* ``uncertain``: the estimator says the servos' friction leaves the mass anywhere in [``low_kg``, ``high_kg``]
+  (``friction_band``), or that no mass explains the torques (``friction_mismatch``): no value settles.
 * ``estimating``: still, or between valid estimates, but not settled yet.
 * ``moving``: the arm moves; ``mass_kg`` is the last settled value if there is one (``from_settled``).
 * ``invalid``: nothing usable: no estimate yet, a stale estimator, or a pose where the weight
@@ -126,6 +128,9 @@ class Reporter:
             self._state = "moving"
         elif reason == "still" and estimate.mass_kg is not None:
             self._state = self._still(estimate, wall_time)
+        elif reason in ("friction_band", "friction_mismatch"):
+            self._window.clear()
+            self._state = "uncertain"
         elif reason in ("ill_conditioned", "theta_threshold", "speed_gate"):
             self._window.clear()
             self._state = "moving" if reason == "speed_gate" else "invalid"
@@ -208,5 +213,7 @@ class Reporter:
             stale=self._settled_stale,
             com_offset_m=com,
             com_std_m=com_std,
+            low_kg=latest.low_kg if latest is not None else None,
+            high_kg=latest.high_kg if latest is not None else None,
             estimate_reason=latest.reason if latest is not None else "none",
         )

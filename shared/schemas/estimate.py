@@ -41,12 +41,22 @@ class MassEstimate(WireMessage):
     std_kg: float | None = Field(ge=0, le=100, description="Its standard deviation, kg; null when unknown.")
     reason: str = Field(
         min_length=1, max_length=32,
-        description="still | moving (valid); settling | uncertain | ill_conditioned | speed_gate | theta_threshold.",
+        description="still | moving (valid); settling | uncertain | ill_conditioned | speed_gate | theta_threshold | "
+        "friction_band | friction_mismatch.",
     )
     method: str = Field(min_length=1, max_length=16, description="Estimation method (lsq, smo, paper, momentum).")
     payload_changes: int = Field(default=0, ge=0, description="Grasps and releases detected since it started.")
     change_from_kg: float | None = Field(default=None, ge=-100, le=100, description="Mass before the latest one, kg.")
     change_to_kg: float | None = Field(default=None, ge=-100, le=100, description="Mass after the latest one, kg.")
+    low_kg: float | None = Field(
+        default=None, ge=0, le=100,
+        description="Lightest mass the servos' gearbox friction leaves possible, kg; null without a friction model "
+        "([estimator.friction]).",
+    )
+    high_kg: float | None = Field(
+        default=None, ge=0, le=100,
+        description="Heaviest mass it leaves possible, kg; null without a friction model, or while unbounded.",
+    )
     com_offset_m: list[Coordinate] | None = Field(
         default=None, min_length=3, max_length=3,
         description="Fitted object CoM in the grasp frame, m (lsq with estimate_com); null when not fitted.",

@@ -9,7 +9,7 @@ from pydantic import Field
 from armscale.shared.schemas.base import WireMessage
 from armscale.shared.schemas.estimate import Coordinate, Deviation
 
-ReportState = Literal["settled", "estimating", "moving", "no_object", "invalid"]
+ReportState = Literal["settled", "estimating", "moving", "no_object", "uncertain", "invalid"]
 
 
 class MassReport(WireMessage):
@@ -20,8 +20,10 @@ class MassReport(WireMessage):
     stamp: float = Field(ge=0, description="stamp of the newest estimate behind this report, s (gateway clock).")
     state: ReportState = Field(
         description="settled: stable within its σ, arm still. estimating: still, not stable yet. moving: the "
-        "arm moves (mass_kg is the last settled value if any). no_object: settled near zero. invalid: no usable "
-        "estimate (no data, stale estimator, or a pose where the weight cannot be felt)."
+        "arm moves (mass_kg is the last settled value if any). no_object: settled near zero. uncertain: the "
+        "servos' gearbox friction leaves the mass anywhere in [low_kg, high_kg], too wide to settle (estimate_reason "
+        "friction_band), or no mass explains the torques (friction_mismatch). invalid: no usable estimate (no "
+        "data, stale estimator, or a pose where the weight cannot be felt)."
     )
     mass_kg: float | None = Field(ge=-100, le=100, description="Mass, kg; null if there is none.")
     std_kg: float | None = Field(ge=0, le=100, description="Standard deviation of mass_kg, kg; null if unknown.")
@@ -44,6 +46,14 @@ class MassReport(WireMessage):
     )
     com_std_m: list[Deviation] | None = Field(
         default=None, min_length=3, max_length=3, description="Standard deviation of each com_offset_m component, m."
+    )
+    low_kg: float | None = Field(
+        default=None, ge=0, le=100,
+        description="Of the newest estimate: the lightest mass the servos' friction leaves possible, kg; null "
+        "without a friction model.",
+    )
+    high_kg: float | None = Field(
+        default=None, ge=0, le=100, description="The heaviest, kg; null without a friction model or while unbounded."
     )
     estimate_reason: str = Field(max_length=32, description="reason of the newest estimate/mass behind it.")
     catalog_match: str | None = Field(

@@ -1,0 +1,109 @@
+"""The friction's bounds on the mass: against torques built by hand, and on the simulated m6 servos."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from armscale.deploy.simulate import SimulationConfig, run
+from armscale.services.estimator.friction_band import FrictionBand
+from armscale.services.reporter.reporter import Reporter, ReporterConfig
+from armscale.shared.friction import FrictionBudget
+from armscale.shared.profiles import load_profile, load_robot
+from armscale.shared.schemas.estimate import MassEstimate
+from armscale.shared.servos import load_servo
+
+H = 0.004
+
+
+@pytest.fixture(scope="module")
+def justina():
+    profile = load_profile("justina")
+    return profile, load_robot(profile)
+
+
+def _band(justina, **overrides) -> FrictionBand:
+    profile, robot = justina
+    settings = dict(torque_constant_uncertainty=0.1, friction_uncertainty=0.25, com_radius_m=0.05)
+    settings.update(overrides)
+    assert profile.servos is not None
+    return FrictionBand(robot, profile.grasp_point(), profile.servos, "m6", sample_period_s=H, **settings)
+
+
+def _holding_torque(justina, mass: float, friction_share: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """q and the torque a servo at rest may show holding ``mass`` at the grasp pose: what the load needs plus
+    friction f at a share (−1 … 1 per joint) of its m6 budget, as the gearbox leaves it after an approach.
+    The budget depends on the motor torque, which includes f: a fixed point, reached in a few passes."""
+    profile, robot = justina
+    q = np.array(profile.grasp_pose)
+    grasp = profile.grasp_point()
+    load = robot.gravity_torque(q) - mass * robot.payload_gravity_regressor(q, grasp.frame, grasp.offset)
+    assert profile.servos is not None
+    budget = FrictionBudget("m6", [load_servo(s).friction("m6") for s in profile.servos])
+    friction = np.zeros_like(q)
+    for _ in range(50):
+        friction = friction_share * budget(load + friction, -load, np.zeros_like(q))
+    return q, load + friction
+
+
+def _feed(band: FrictionBand, q: np.ndarray, u: np.ndarray, seconds: float = 0.5) -> None:
+    for _ in range(round(seconds / H)):
+        band.add(q, u, still=True)
+
+
+@pytest.mark.parametrize("share", [-1.0, -0.5, 0.0, 0.5, 1.0])
+def test_bounds_hold_the_mass_whatever_friction_the_approach_left(justina, share):
+    band = _band(justina)
+    q, u = _holding_torque(justina, 0.25, np.full(7, share))
+    _feed(band, q, u)
+    assert band.bounds is not None and not band.bounds.empty
+    assert band.bounds.low_kg <= 0.25 <= band.bounds.high_kg
+    # The budget is tens of percent of the payload's torque: at rest, the bounds cannot be narrow.
+    assert band.bounds.half_width_kg > 0.1
+
+
+def test_torques_no_mass_explains_give_empty_bounds_and_a_new_grasp_forgets_them(justina):
+    band = _band(justina)
+    q, u = _holding_torque(justina, 0.25, np.zeros(7))
+    _feed(band, q, u)
+    assert band.bounds is not None and band.bounds.low_kg <= 0.25 <= band.bounds.high_kg
+    # Every servo pushing the other way, as hard: no payload (a mass is never negative) explains that.
+    _feed(band, q, -u)
+    assert band.bounds is not None and band.bounds.empty
+    # A grasp or release forgets what came before.
+    band.reset()
+    q, heavy = _holding_torque(justina, 0.6, np.full(7, 0.5))
+    _feed(band, q, heavy)
+    assert band.bounds is not None and band.bounds.low_kg <= 0.6 <= band.bounds.high_kg
+
+
+def test_moving_samples_make_no_block(justina):
+    band = _band(justina)
+    q, u = _holding_torque(justina, 0.25, np.zeros(7))
+    for i in range(round(1.0 / H)):
+        band.add(q, u, still=i % 50 != 0)  # never 0.25 s still in a row
+    assert band.bounds is None
+
+
+def test_reporter_says_uncertain_with_the_bounds():
+    reporter = Reporter("justina", ReporterConfig())
+    for i in range(200):
+        reporter.update(MassEstimate(stamp=i * H, seq=i, mass_kg=None, std_kg=None, reason="friction_band",
+                                     method="lsq", low_kg=0.0, high_kg=0.7), wall_time=i * H)
+    report = reporter.report(200 * H)
+    assert report.state == "uncertain"
+    assert (report.low_kg, report.high_kg) == (0.0, 0.7) and report.mass_kg is None
+
+
+@pytest.mark.parametrize("believed", [0.5, 0.125])
+def test_a_wrong_belief_is_not_handed_back_as_settled(believed):
+    """Justina on m6 servos holding 0.25 kg, the controller compensating 2× or 0.5× of it from the start: at
+    rest friction hands back whatever is compensated, so the report must say it does not know, with bounds
+    that hold the truth."""
+    summary = run(SimulationConfig(mass_kg=0.25, duration_s=9.0, believed_mass_kg=believed,
+                                   plant={"actuators": {"set": "m6"}},
+                                   estimator={"friction": {"model": "m6"}})).summary
+    assert summary["report_state"] == "uncertain"
+    assert summary["final_reason"] == "friction_band"
+    assert summary["covers_truth"] is True
+    assert summary["low_kg"] <= 0.25 <= summary["high_kg"]  # type: ignore[operator]
