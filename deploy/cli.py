@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML (default: embedded)")
     demo.add_argument("--gateway", choices=["sim", "dynamixel"], default="sim",
                       help="sim, or the Dynamixel gateway on an emulated bus backed by the simulator")
+    demo.add_argument("--actuators", choices=["ideal", *FRICTION_MODELS], default="ideal",
+                      help="the arm's servos: ideal torque sources (default) or BAM's friction model on the profile's "
+                           "servos, for the plant behind either gateway; the estimator bounds the mass with it")
     demo.add_argument("--plot", type=Path, default=Path("armscale_demo.png"), metavar="FILE.png",
                       help="where to write the plot (default armscale_demo.png)")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
@@ -282,12 +285,11 @@ def _demo(args: argparse.Namespace) -> int:
         raise UsageError(f"--plot must name a .png file, got {args.plot}")
     config = _deployment(args)
     try:
-        summary = run_demo(config, DemoOptions(mass_kg=args.mass, gateway=args.gateway, plot=args.plot,
-                                               live=sys.stderr.isatty()))
+        summary = run_demo(config, DemoOptions(mass_kg=args.mass, gateway=args.gateway, actuators=args.actuators,
+                                               plot=args.plot, live=sys.stderr.isatty()))
     except (ZenohUnavailableError, StackUnavailableError) as e:
         raise UsageError(str(e)) from e
-    sys.stdout.write(_human_summary(summary) + f"\n  report state    {summary['report_state']}\n"
-                     f"  plot            {args.plot}\n")
+    sys.stdout.write(_human_summary(summary) + f"\n  plot            {args.plot}\n")
     if args.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     return 0

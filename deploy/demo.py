@@ -21,6 +21,7 @@ from armscale.deploy.client import SERVICES, StackClient
 from armscale.deploy.config import DeploymentConfig
 from armscale.deploy.simulate import Trace, summarize
 from armscale.deploy.supervisor import Supervisor
+from armscale.gateway.sim.actuators import ActuatorConfig
 from armscale.shared.keys import Keys
 from armscale.shared.profiles import load_profile
 from armscale.shared.schemas.codec import DecodeError, decode
@@ -39,6 +40,9 @@ class DemoOptions:
     mass_kg: float = 0.25
     gateway: str = "sim"
     """``sim``, or ``dynamixel``: the Dynamixel gateway on an emulated bus (a pty) backed by the plant."""
+    actuators: str = "ideal"
+    """The plant's servos: ``ideal``, or a BAM friction model (``m5``, ``m6``) on the profile's servos. The
+    estimator is told the same model (``[estimator.friction]``) unless the deployment names one."""
     max_wait_s: float = 40.0
     settled_for_s: float = 1.0
     plot: Path | None = None
@@ -81,6 +85,8 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
     keys = Keys(config.robot)
     n = len(profile.grasp_pose)
     recorder = _Recorder(n)
+    if options.actuators != "ideal" and config.estimator.friction.model == "none":
+        config.estimator.friction.model = options.actuators  # type: ignore[assignment]
     with ExitStack() as stack:
         if options.gateway == "dynamixel":
             from armscale.gateway.dynamixel.config import JointConfig
@@ -88,6 +94,7 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
 
             emulator = stack.enter_context(DynamixelEmulator(
                 config.robot, options.mass_kg, held_until_torque=True, seed=config.gateway.plant.seed,
+                actuators=ActuatorConfig(set=options.actuators, seed=config.gateway.plant.seed),
             ))
             config.gateway.kind = "dynamixel"
             config.gateway.dynamixel.port = emulator.port_path
@@ -96,6 +103,7 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
             ]
         else:
             config.gateway.initial_payload_kg = options.mass_kg
+            config.gateway.plant.actuators.set = options.actuators  # type: ignore[assignment]
         final = _drive(stack, config, profile.grasp_pose, keys, recorder, options)
     return _summarize_demo(config, options, recorder, final)
 
@@ -134,9 +142,13 @@ def _summarize_demo(config: DeploymentConfig, options: DemoOptions, recorder: _R
         method=config.estimator.method,
         robot=config.robot,
         gateway=options.gateway,
+        actuators=options.actuators,
         samples=len(trace.t),
         seed=config.gateway.plant.seed,
+        final_reason=final.estimate_reason,
     )
+    if config.estimator.friction.model != "none":
+        summary.update(friction_bounds=config.estimator.friction.model, low_kg=final.low_kg, high_kg=final.high_kg)
     if options.plot is not None:
         from armscale.deploy.plot import plot_trace
 
@@ -147,7 +159,11 @@ def _summarize_demo(config: DeploymentConfig, options: DemoOptions, recorder: _R
 
 
 def _watch(recorder: _Recorder, options: DemoOptions) -> None:
-    """Until the report has been settled for ``settled_for_s`` of arm time, or ``max_wait_s``."""
+    """Until the report has been settled for ``settled_for_s`` of arm time, or ``max_wait_s``.
+
+    An ``uncertain`` report (the servos' friction hides the mass) ends the wait the same way: once the arm
+    is at rest, it stays so until the arm moves again.
+    """
     deadline = time.monotonic() + options.max_wait_s
     settled_since: float | None = None
     while time.monotonic() < deadline:
@@ -159,10 +175,12 @@ def _watch(recorder: _Recorder, options: DemoOptions) -> None:
             continue
         if options.live:
             mass = "—" if report.mass_kg is None else f"{report.mass_kg:.4f} kg"
+            if report.state == "uncertain" and report.low_kg is not None:
+                mass = f"{report.low_kg:.3f} … {'?' if report.high_kg is None else f'{report.high_kg:.3f}'} kg"
             std = "" if report.std_kg is None else f" ± {report.std_kg:.4f}"
             sys.stderr.write(f"\r  t {joint.stamp:6.2f} s   {report.state:<10}  mass {mass}{std}      ")
             sys.stderr.flush()
-        if report.state == "settled":
+        if report.state in ("settled", "uncertain"):
             settled_since = report.stamp if settled_since is None else settled_since
             if report.stamp - settled_since >= options.settled_for_s:
                 break

@@ -237,3 +237,14 @@ def test_demo_on_the_emulated_dynamixel_bus_is_accurate():
     assert summary["gateway"] == "dynamixel"
     assert summary["report_state"] == "settled"
     assert abs(summary["error_pct"]) <= 3.0
+
+
+def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_mass():
+    """The Dynamixel gateway on an emulated bus whose servos have BAM's m6 gearbox friction, torque constants
+    off by up to 10% and Present Current's resolution: the live estimator bounds the mass with the friction
+    (``[estimator.friction] model = "m6"``) and the report says ``uncertain``, with bounds that hold it."""
+    summary = run_demo(stack_config(free_port()),
+                       DemoOptions(mass_kg=0.25, gateway="dynamixel", actuators="m6", live=False))
+    assert summary["report_state"] == "uncertain"
+    assert summary["final_reason"] == "friction_band"
+    assert summary["low_kg"] <= 0.25 <= summary["high_kg"]
