@@ -47,8 +47,8 @@ def _holding_torque(justina, mass: float, friction_share: np.ndarray) -> tuple[n
 
 
 def _feed(band: FrictionBand, q: np.ndarray, u: np.ndarray, seconds: float = 0.5) -> None:
-    for _ in range(round(seconds / H)):
-        band.add(q, u, still=True)
+    for i in range(round(seconds / H)):
+        band.add(i * H, q, np.zeros_like(q), u, still=True)
 
 
 @pytest.mark.parametrize("share", [-1.0, -0.5, 0.0, 0.5, 1.0])
@@ -77,12 +77,42 @@ def test_torques_no_mass_explains_give_empty_bounds_and_a_new_grasp_forgets_them
     assert band.bounds is not None and band.bounds.low_kg <= 0.6 <= band.bounds.high_kg
 
 
-def test_moving_samples_make_no_block(justina):
+def test_a_block_that_starts_or_stops_sliding_says_nothing(justina):
     band = _band(justina)
     q, u = _holding_torque(justina, 0.25, np.zeros(7))
-    for i in range(round(1.0 / H)):
-        band.add(q, u, still=i % 50 != 0)  # never 0.25 s still in a row
-    assert band.bounds is None
+    for i in range(band.block_samples):
+        v = np.full(7, 0.05 * (i % 2))  # neither sliding nor stuck on any joint
+        band.add(i * H, q, v, u, still=False)
+    assert band.bounds is not None and band.bounds.low_kg == 0.0 and band.bounds.high_kg == float("inf")
+
+
+def test_sliding_one_way_narrows_the_bounds_rest_leaves(justina):
+    """The elbow and the wrist pitch slide at 0.3 rad/s, the other joints stay put: the servos' friction is the
+    whole budget against the motion (as the plant applies it): one such block nearly halves what rest allows."""
+    profile, robot = justina
+    mass = 0.25
+    grasp = profile.grasp_point()
+    loaded = robot.with_payload(profile.payload(mass, None))
+    assert profile.servos is not None
+    budget = FrictionBudget("m6", [load_servo(s).friction("m6") for s in profile.servos])
+    velocity = np.zeros(7)
+    velocity[[3, 5]] = 0.3
+    band = _band(justina)
+    q0 = np.array(profile.grasp_pose)
+    for i in range(band.block_samples):
+        q = q0 + velocity * i * H
+        load = loaded.damping * velocity - loaded.inverse_dynamics(q, velocity, np.zeros(7))
+        # At constant velocity the motor holds the load and overcomes the budget; the stuck joints hold theirs.
+        tau_motor = -load
+        for _ in range(30):
+            tau_motor = -load + np.sign(velocity) * budget(tau_motor, load, velocity)
+        band.add(i * H, q, velocity, tau_motor, still=False)
+    sliding = band.bounds
+    assert sliding is not None and sliding.low_kg <= mass <= sliding.high_kg
+    still = _band(justina)
+    _feed(still, q0, robot.gravity_torque(q0) - mass * robot.payload_gravity_regressor(q0, grasp.frame, grasp.offset))
+    assert still.bounds is not None
+    assert sliding.half_width_kg < 0.6 * still.bounds.half_width_kg
 
 
 def test_reporter_says_uncertain_with_the_bounds():

@@ -257,7 +257,7 @@ class MassEstimator:
         m̂ is clipped into [low, high] and σ raised to half the larger distance to either bound, so that
         m̂ ± 2σ spans every mass the friction allows: the estimate is then published (``still``) only where
         the bounds are as narrow as a publishable σ. In motion the bounds say nothing (friction's sign
-        follows the motion, which this rest model does not use), so no mass is given there at all.
+        follows the motion: the bounds take it in, a point estimate cannot), so no mass is given there at all.
         """
         band = self.band
         assert band is not None
@@ -265,7 +265,9 @@ class MassEstimator:
         if tracker is not None and tracker.changes != self._changes_seen:
             self._changes_seen = tracker.changes
             band.reset()  # a grasp or release: the bounds were for what the gripper held before
-        band.add(sample.q, sample.tau_applied, self._still)
+        # The centre of the velocity window: q̂̇ is that sample's velocity.
+        centre = self._window_centre[0]
+        band.add(centre.stamp_s, centre.q, self.velocity, centre.tau_applied, self._still)
         tau_o, mass, std, reason = estimate
         bounds = band.bounds
         if reason != "still":
