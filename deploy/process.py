@@ -22,6 +22,7 @@ from armscale.gateway.hardware import ArmHardware, HardwareError
 from armscale.gateway.service import GatewayService
 from armscale.gateway.sim.hardware import SimArm
 from armscale.services.controller.service import ControllerService
+from armscale.services.estimator.friction_band import friction_servos
 from armscale.services.estimator.service import EstimatorService
 from armscale.services.reporter.service import ReporterService
 from armscale.shared.heartbeat import LocalBeats
@@ -64,6 +65,11 @@ def load_deployment(path: Path | None) -> tuple[DeploymentConfig, RobotProfile, 
         robot = load_robot(profile)
     except (ProfileError, RobotModelError) as e:
         raise ConfigError(f"{source}robot: {e}") from e
+    if config.estimator.friction.model != "none":
+        try:
+            friction_servos(config.estimator.friction, profile.servos, robot.n)
+        except ValueError as e:
+            raise ConfigError(f"{source}estimator.friction: {e}") from e
     if config.gateway.kind == "dynamixel":
         try:
             DynamixelArm(robot, config.gateway.dynamixel).configure()

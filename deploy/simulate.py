@@ -19,6 +19,7 @@ from armscale.gateway.sim.plant import PlantConfig, SimulatedArm, profile_plant_
 from armscale.services.controller.pd_gravity import PDGravityController
 from armscale.services.controller.trajectory import QuinticTrajectory
 from armscale.services.estimator.core import EstimatorConfig, EstimatorTick, MassEstimator
+from armscale.services.estimator.friction_band import friction_servos
 from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.reporter.reporter import Reporter, ReporterConfig
 from armscale.shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
@@ -121,6 +122,8 @@ def prepare(config: SimulationConfig) -> tuple[RobotProfile, RobotModel]:
     if config.plant.actuators.set != "ideal":
         # Fails here, with the servo and set at fault, rather than after the tare pass or mid-run.
         JointActuators(profile_plant_config(profile, config.plant).actuators, robot.n)
+    if config.estimator.friction.model != "none":
+        friction_servos(config.estimator.friction, profile.servos, robot.n)
     return profile, robot
 
 

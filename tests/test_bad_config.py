@@ -48,6 +48,8 @@ CONFIG_CASES: dict[str, ConfigCase] = {
     "unknown_robot": ConfigCase("robot: unknown robot 'nosuchrobot' (shipped robots:", top='robot = "nosuchrobot"\n'),
     "motors_not_the_arm": ConfigCase(f"gateway.dynamixel: 1 joints configured, the arm has {len(_JUSTINA.grasp_pose)}",
                                      dynamixel='joints = [{ id = 1, model = "XM430-W350" }]\n'),
+    "friction_model_not_published": ConfigCase("estimator.friction: servo 'mx64' has no m1 parameters",
+                                               tables='[estimator.friction]\nmodel = "m1"\n'),
 }
 
 SERVICES = ("gateway", "estimator", "controller", "reporter")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from armscale.deploy.simulate import SimulationConfig, run
+from armscale.services.estimator.config import FrictionBoundsConfig
 from armscale.services.estimator.friction_band import FrictionBand
 from armscale.services.reporter.reporter import Reporter, ReporterConfig
 from armscale.shared.friction import FrictionBudget
@@ -22,12 +23,9 @@ def justina():
     return profile, load_robot(profile)
 
 
-def _band(justina, **overrides) -> FrictionBand:
+def _band(justina) -> FrictionBand:
     profile, robot = justina
-    settings = dict(torque_constant_uncertainty=0.1, friction_uncertainty=0.25, com_radius_m=0.05)
-    settings.update(overrides)
-    assert profile.servos is not None
-    return FrictionBand(robot, profile.grasp_point(), profile.servos, "m6", sample_period_s=H, **settings)
+    return FrictionBand(robot, profile.grasp_point(), FrictionBoundsConfig(model="m6"), profile.servos, H)
 
 
 def _holding_torque(justina, mass: float, friction_share: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -137,3 +135,15 @@ def test_a_wrong_belief_is_not_handed_back_as_settled(believed):
     assert summary["final_reason"] == "friction_band"
     assert summary["covers_truth"] is True
     assert summary["low_kg"] <= 0.25 <= summary["high_kg"]  # type: ignore[operator]
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--friction-bounds", "m1"], "servo 'mx64' has no m1 parameters"),
+    (["--robot", "katana", "--friction-bounds", "m6"], "needs each joint's servo"),
+])
+def test_friction_bounds_the_servos_cannot_have_are_one_line_and_exit_2(args, message, capsys):
+    from armscale.deploy.cli import main
+
+    assert main(["simulate", "--duration", "1", *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1

@@ -178,15 +178,9 @@ class MassEstimator:
         self._changes_seen = 0
 
     def _friction_band(self, config: EstimatorConfig, profile_servos: list[str] | None) -> FrictionBand | None:
-        friction = config.friction
-        if friction.model == "none":
+        if config.friction.model == "none":
             return None
-        servos = friction.servos if friction.servos is not None else profile_servos
-        if servos is None:
-            raise ValueError(f"[estimator.friction] model {friction.model} needs each joint's servo, and neither it "
-                             "nor the robot profile names them")
-        return FrictionBand(self.robot, self.grasp, servos, friction.model, friction.torque_constant_uncertainty,
-                            friction.friction_uncertainty, friction.com_radius_m, self.h)
+        return FrictionBand(self.robot, self.grasp, config.friction, profile_servos, self.h)
 
     @property
     def paper_joint(self) -> int | None:

@@ -45,10 +45,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from armscale.services.estimator.config import FrictionBoundsConfig
 from armscale.shared.friction import FrictionBudget
 from armscale.shared.payload import GraspPoint, Payload
 from armscale.shared.robot_model import RobotModel
-from armscale.shared.servos import load_servo
+from armscale.shared.servos import FrictionParams, ServoError, load_servo
 
 BLOCK_S = 0.25
 """Still samples are averaged in blocks of this, s: the encoder noise averages out, and a block is short
@@ -73,6 +74,21 @@ class MassBounds:
         return 0.5 * (self.high_kg - self.low_kg)
 
 
+def friction_servos(friction: FrictionBoundsConfig, profile_servos: list[str] | None, n: int) -> list[FrictionParams]:
+    """Each joint's parameters (n,) of ``friction.model``, for its servo (``friction.servos`` or the profile's).
+
+    Raises ValueError (ServoError) with one line naming what is missing: no servos, the wrong count, an
+    unknown servo, or a servo BAM published no such model for.
+    """
+    servos = friction.servos if friction.servos is not None else profile_servos
+    if servos is None:
+        raise ServoError(f"model {friction.model} needs each joint's servo, and neither [estimator.friction] "
+                         "servos nor the robot profile names them")
+    if len(servos) != n:
+        raise ServoError(f"model {friction.model} needs {n} servos, one per joint, got {servos}")
+    return [load_servo(name).friction(friction.model) for name in servos]
+
+
 SLIDING_SPEED = 0.1
 """rad/s: a joint counts as sliding through a block only if |q̇| stays above this in every sample. q̇ is a
 0.25 s slope, which hides a short stick; a tenth of the arm's mean speed keeps such blocks out."""
@@ -88,26 +104,20 @@ class FrictionBand:
     Args:
         robot: the nominal (empty-arm) model.
         grasp: the assumed grasp point c₀.
-        servos: each joint's servo name (n,), as in ``shared/actuators/``.
-        model: the BAM model ('m1' … 'm6') whose budget bounds the friction.
-        torque_constant_uncertainty: δ, relative.
-        friction_uncertainty: ε, relative.
-        com_radius_m: how far the CoM may be from c₀, m.
+        config: the friction model, δ, ε and the CoM's radius.
+        profile_servos: each joint's servo (the robot profile's), where ``config`` names none.
         sample_period_s: h, s.
     """
 
-    def __init__(self, robot: RobotModel, grasp: GraspPoint, servos: list[str], model: str,
-                 torque_constant_uncertainty: float, friction_uncertainty: float, com_radius_m: float,
-                 sample_period_s: float) -> None:
-        if len(servos) != robot.n:
-            raise ValueError(f"friction bounds need {robot.n} servos, one per joint, got {servos}")
+    def __init__(self, robot: RobotModel, grasp: GraspPoint, config: FrictionBoundsConfig,
+                 profile_servos: list[str] | None, sample_period_s: float) -> None:
         self.robot = robot
         self.unit = robot.with_payload(Payload(mass_kg=1.0, frame=grasp.frame, com_offset=grasp.offset))
         self.grasp = grasp
-        self.budget = FrictionBudget(model, [load_servo(name).friction(model) for name in servos])
-        self.delta = torque_constant_uncertainty
-        self.epsilon = friction_uncertainty
-        self.com_radius_m = com_radius_m
+        self.budget = FrictionBudget(config.model, friction_servos(config, profile_servos, robot.n))
+        self.delta = config.torque_constant_uncertainty
+        self.epsilon = config.friction_uncertainty
+        self.com_radius_m = config.com_radius_m
         self.block_samples = max(1, round(BLOCK_S / sample_period_s))
         self._blocks: deque[tuple[float, float]] = deque(maxlen=MAX_BLOCKS)
         self._velocity_noise = np.full(robot.n, 0.005)  # rad/s, until a still block measures it
