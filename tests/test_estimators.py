@@ -555,3 +555,64 @@ def test_after_a_gap_the_weighing_carries_on_and_after_a_new_run_it_starts_afres
     # A new gateway run (its seq starts over) is a new arm, for all the estimator knows: it weighs afresh.
     estimator.reset(after[0])
     assert estimator.update(after[1]).mass_kg is None
+
+
+def test_the_state_and_mass_steps_give_exactly_what_one_update_gives(justina):
+    profile, robot = justina
+    whole, split = _estimator(justina), _estimator(justina)
+    samples = _held_at_rest(robot, profile, 0.3, 0, round(2.0 / H))
+    whole.reset(samples[0])
+    split.reset(samples[0])
+    for sample in samples[1:]:
+        expected = whole.update(sample)
+        state = split.state_step(sample)
+        tick = split.mass_step(sample, state)
+        assert np.array_equal(state.q, expected.q_ekf) and np.array_equal(state.v, expected.v_ekf)
+        assert (tick.mass_kg, tick.std_kg, tick.reason, tick.confident_mass_kg) == (
+            expected.mass_kg, expected.std_kg, expected.reason, expected.confident_mass_kg)
+        assert np.array_equal(tick.tau_o, expected.tau_o)
+    assert expected.confident_mass_kg == pytest.approx(0.3, rel=0.01)  # the run held a mass, and fed it to the EKF
+
+
+def test_the_service_puts_the_state_before_the_mass_work_with_the_payload_held_so_far(justina):
+    import logging
+
+    from armscale.services.estimator.config import EstimatorConfig
+    from armscale.services.estimator.service import EstimatorService, EstimatorServiceConfig
+    from armscale.shared.heartbeat import HeartbeatConfig
+    from armscale.shared.keys import Keys
+    from armscale.shared.schemas.codec import decode
+    from armscale.shared.schemas.estimate import StateEstimate
+    from armscale.shared.schemas.joint_state import JointState
+    from armscale.shared.service import ServiceContext
+
+    profile, robot = justina
+    context = ServiceContext(None, Keys("justina"), profile, robot,  # type: ignore[arg-type]
+                             HeartbeatConfig(), 1.0 / H, logging.getLogger("test"))
+    service = EstimatorService(context, EstimatorConfig(), EstimatorServiceConfig(tare_file="/nonexistent/tare.json"))
+    mass_steps = []
+    mass_step = service.estimator.mass_step
+
+    def counted(sample, state):
+        mass_steps.append(sample.seq)
+        return mass_step(sample, state)
+
+    service.estimator.mass_step = counted  # type: ignore[method-assign]
+
+    class Publisher:
+        def __init__(self):
+            self.states = []
+
+        def put(self, payload):  # what the mass work had done when the state went out
+            self.states.append((decode(payload, StateEstimate, robot.n), list(mass_steps)))
+
+    publisher = Publisher()
+    ticks = []
+    for s in _held_at_rest(robot, profile, 0.3, 0, round(2.0 / H)):
+        message = JointState(stamp=s.stamp_s, seq=s.seq, q=s.q.tolist(), tau=s.tau_applied.tolist())
+        ticks.append(service._step(message, publisher))  # type: ignore[arg-type]
+    assert [state.seq for state, _ in publisher.states] == list(range(len(ticks)))
+    assert all(done == list(range(1, state.seq)) for state, done in publisher.states)  # sample 0 is the reset
+    # The payload in each state is the one held after the sample before.
+    assert [state.payload_mass_kg for state, _ in publisher.states[1:]] == [t.confident_mass_kg for t in ticks[:-1]]
+    assert ticks[-1].confident_mass_kg == pytest.approx(0.3, rel=0.01)

@@ -1,4 +1,8 @@
-"""The estimator as a library: one :meth:`MassEstimator.update` per gateway sample.
+"""The estimator as a library: one :meth:`MassEstimator.update` per gateway sample, in two steps.
+
+:meth:`MassEstimator.state_step` is the EKF alone, all the controller waits for; :meth:`MassEstimator.mass_step`
+is the rest. The service publishes the state between the two, so the mass work is off the control loop's
+critical path; ``update`` runs both (lock-step ``simulate``).
 
 Every sample, whatever the method: the EKF (the controller's state, with the held payload's weight in
 its model), q̂̇ as the slope of the measured positions over a short window (gating and stillness), and
@@ -39,6 +43,20 @@ from armscale.shared.schemas.estimate import COM_LIMIT_M, MassEstimate
 
 METHODS: tuple[str, ...] = tuple(REGISTRY)
 """The values ``EstimatorConfig.method`` takes, the default first."""
+
+
+@dataclass(frozen=True)
+class ControlState:
+    """What the controller needs of one sample, out of :meth:`MassEstimator.state_step`.
+
+    Attributes:
+        q, v: EKF positions (n,) rad and velocities (n,) rad/s.
+        payload_kg: the mass held (``EstimatorTick.confident_mass_kg``) as of the sample before, kg.
+    """
+
+    q: np.ndarray
+    v: np.ndarray
+    payload_kg: float
 
 
 @dataclass(frozen=True)
@@ -214,12 +232,26 @@ class MassEstimator:
         )
 
     def update(self, sample: JointSample) -> EstimatorTick:
-        tau = sample.tau_applied
+        """Both steps of one sample: :meth:`state_step`, then :meth:`mass_step` (lock-step callers)."""
+        return self.mass_step(sample, self.state_step(sample))
+
+    def state_step(self, sample: JointSample) -> ControlState:
+        """The EKF's step on ``sample``: all the controller needs, so a service publishes it before the mass work.
+
+        Its payload is the one held after the previous sample's :meth:`mass_step`; call that next, on the same
+        sample, before the following ``state_step`` (the EKF's model carries the payload it fixes).
+        """
         # The payload estimated so far stands in for the real one over this sample.
-        self.ekf.predict(tau + self._fault_torque)
+        self.ekf.predict(sample.tau_applied + self._fault_torque)
         self.ekf.update(sample.q)
+        tracker = self.method.tracker
+        return ControlState(self.ekf.q.copy(), self.ekf.v.copy(), 0.0 if tracker is None else tracker.held_kg)
+
+    def mass_step(self, sample: JointSample, state: ControlState) -> EstimatorTick:
+        """The mass work on ``sample``, whose :meth:`state_step` gave ``state``: the SMO where it runs, q̂̇, stillness,
+        the method, the friction's bounds, and the payload held (and given to the next sample's EKF)."""
         if self.smo is not None:
-            self.smo.update(sample.q, tau, self.h)
+            self.smo.update(sample.q, sample.tau_applied, self.h)
         self.velocity = self.velocity_filter(sample.q, sample.stamp_s)
         self._update_stillness()
         self._window_centre.append(sample)
@@ -241,7 +273,7 @@ class MassEstimator:
         # A method without a tracker holds nothing and detects no change: the tick's defaults.
         fit = () if tracker is None else (tracker.held_kg, tracker.changes, tracker.last_change_kg, *tracker.com())
         return EstimatorTick(
-            sample.stamp_s, self.ekf.q.copy(), self.ekf.v.copy(), *self._smo_state(), tau_o, mass, std, reason, *fit,
+            sample.stamp_s, state.q, state.v, *self._smo_state(), tau_o, mass, std, reason, *fit,
             bounds=None if self.band is None else self.band.bounds,
         )
 

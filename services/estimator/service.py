@@ -1,8 +1,10 @@
 """The estimator process: SMO + EKF + mass, one update per ``joint_state``.
 
 Publishes ``estimate/state`` (for the controller) and ``estimate/mass`` (for the reporter) for
-every sample. A gap in the sample sequence longer than RESET_GAP_SAMPLES, or a sequence that goes
-backwards (the gateway restarted), re-initialises the estimator from the next sample.
+every sample, the state as soon as the EKF has it and the mass after the mass work (core.py), so that the
+control loop never waits for the least squares. A gap in the sample sequence longer than
+RESET_GAP_SAMPLES, or a sequence that goes backwards (the gateway restarted), re-initialises the
+estimator from the next sample.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
-from armscale.services.estimator.core import EstimatorConfig, EstimatorTick, MassEstimator
+from armscale.services.estimator.core import ControlState, EstimatorConfig, EstimatorTick, MassEstimator
 from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.shared.heartbeat import HeartbeatPublisher
 from armscale.shared.joint_sample import JointSample
@@ -108,12 +110,8 @@ class EstimatorService:
                 self.rejects.reject(item[0], e)
                 continue
             last_sample_at = time.monotonic()
-            tick = self._step(message)
+            tick = self._step(message, state_pub)
             self._advance_tare()
-            state_pub.put(encode(StateEstimate(
-                stamp=message.stamp, seq=message.seq, q=tick.q_ekf.tolist(), dq=tick.v_ekf.tolist(),
-                payload_mass_kg=tick.confident_mass_kg,
-            )))
             mass_pub.put(encode(tick.mass_estimate(message.seq, self.config.method)))
 
     def _load_tare(self) -> None:
@@ -177,19 +175,31 @@ class EstimatorService:
             query.reply(self.keys.tare, encode(result))
         self._tare_query = None
 
-    def _step(self, message: JointState) -> EstimatorTick:
+    def _step(self, message: JointState, state_pub: zenoh.Publisher) -> EstimatorTick:
+        """Put ``estimate/state`` for ``message`` as soon as the EKF has it, then do the mass work."""
         sample = JointSample.from_message(message)
         last = self._last_seq
         self._last_seq = message.seq
-        if last is None or message.seq <= last:
+        restart = last is None or message.seq <= last or message.seq - last > RESET_GAP_SAMPLES
+        if restart:
+            tick = self._restart(sample, last)
+            state = ControlState(tick.q_ekf, tick.v_ekf, tick.confident_mass_kg)
+        else:
+            state = self.estimator.state_step(sample)
+        state_pub.put(encode(StateEstimate(
+            stamp=message.stamp, seq=message.seq, q=state.q.tolist(), dq=state.v.tolist(),
+            payload_mass_kg=state.payload_kg,
+        )))
+        return tick if restart else self.estimator.mass_step(sample, state)
+
+    def _restart(self, sample: JointSample, last: int | None) -> EstimatorTick:
+        if last is None or sample.seq <= last:
             # A first sample, or one from a new gateway run (a new arm, for all we know): weigh afresh.
             if last is not None:
-                self.log.warning("sample %d after %d: a new gateway run; weighing afresh", message.seq, last)
+                self.log.warning("sample %d after %d: a new gateway run; weighing afresh", sample.seq, last)
             self.resets += 1
             return self.estimator.reset(sample)
-        if message.seq - last > RESET_GAP_SAMPLES:
-            # The same run after a gap: the observers cannot integrate across it, the weighing carries on.
-            self.log.warning("sample %d after %d: resuming after a gap, the mass fit kept", message.seq, last)
-            self.resets += 1
-            return self.estimator.reset(sample, resume=True)
-        return self.estimator.update(sample)
+        # The same run after a gap: the observers cannot integrate across it, the weighing carries on.
+        self.log.warning("sample %d after %d: resuming after a gap, the mass fit kept", sample.seq, last)
+        self.resets += 1
+        return self.estimator.reset(sample, resume=True)
