@@ -1,72 +1,65 @@
-"""Control-loop latency, rate headroom, CPU and lock-step speed of the distributed stack on loopback Zenoh.
+"""Control-loop latency of the distributed stack on loopback Zenoh, as ratios to the bare floor beside it.
 
-What it runs: the whole stack as ``armscale up`` runs it (``deploy.supervisor.Supervisor``: a Zenoh
-router in this process plus the gateway, estimator, controller and reporter processes), simulated
-Justina, the default estimator method, on ``tcp/127.0.0.1:<free port>``. Each measurement starts a
-fresh stack, waits until every service is alive and torque commands flow, then puts the grasp goal
-(``[0.4, 0.1, 0.1, 1.0, 0.1, 0.6, -0.3]`` on ``armscale/justina/goal``, a 2 s move at the
-controller's default 0.5 rad/s) and measures for a fixed window, so the arm moves for the first 2 s
-of it and stands still after.
+What it runs, per rate (``--rates``, default 250 500 1000 Hz) and per loop QoS (``--qos``, default the
+deployment's), alternating, ``--rounds`` times:
 
-How latency is measured: an observer Zenoh session in this process (a client of the same router,
-like any other subscriber) subscribes to ``joint_state`` and ``torque_command`` and stamps every
-arrival with ``time.perf_counter`` in the callback (decoding happens after the run). For the
-joint_state with ``seq`` n, latency = arrival of the first torque_command with ``answers_seq`` n −
-arrival of joint_state n. Both arrivals are seen by the same observer over the same router hop, so
-the observer's own hop (router → observer) cancels to first order; what remains is the loop
-gateway → router → estimator → router → controller → router, i.e. what the gateway sees minus its
-own router hop. It is not the gateway's internal timing: scheduling of the observer thread adds
-noise of its own, and on a loaded machine (all processes share this machine's cores) that noise
-is part of what is measured.
+* **floor**: three relay processes through one Zenoh router, no math (``bench/loop_floor.py``): a gateway that
+  puts a ~200-byte msgpack joint_state every period and waits for its answer like the sim gateway, an
+  estimator that answers each with an estimate/state, a controller that answers each with a torque_command.
+  The router runs in this process, as the supervisor's does.
+* **stack**: the whole stack as ``armscale up`` runs it (``deploy.supervisor.Supervisor``: a Zenoh router in
+  this process plus the gateway, estimator, controller and reporter processes), simulated Justina, the
+  default estimator method. Once every service is alive and commands flow, the grasp goal
+  (``[0.4, 0.1, 0.1, 1.0, 0.1, 0.6, -0.3]``, a 2 s move at 0.5 rad/s) is put and the window opens: the arm
+  moves for its first 2 s and stands still after.
+
+Both on ``tcp/127.0.0.1:<free port>``, with the same QoS on the loop keys (shared/loop_qos.py).
+
+How latency is measured: an observer Zenoh session in this process (a client of the same router) subscribes
+to ``joint_state`` and ``torque_command`` and stamps every arrival with ``time.perf_counter`` in the callback
+(decoding happens after the run). For the joint_state with ``seq`` n, latency = arrival of the first
+torque_command with ``answers_seq`` n − arrival of joint_state n. The observer's own hop cancels to first
+order; what remains is gateway → router → estimator → router → controller → router. On a loaded machine the
+observer's scheduling is part of what is measured, for the floor and the stack alike: compare them within
+one run.
 
 Columns:
 
-* ``p50/p90/p99/max ms``: latency percentiles over the answered joint_states of the window.
-* ``miss %``: answered joint_states whose command arrived *after* the next joint_state (n + 1)
-  arrived: the gateway had already stepped the plant with an older command (a stale command, one
-  sample late or worse). Against the gateway's clock this is a deadline of one sample period
-  plus the gateway's own plant step (it publishes n + 1 after stepping), seen through the observer.
-* ``gw miss %``: the same from the gateway's side, free of the observer's noise: joint_state n + 1
-  carries the torque applied after sample n, which equals the command answering n (clamped and
-  quantized the way the gateway does) exactly when that command was in time. It is the stricter
-  and truer of the two: the gateway's deadline is its next tick, and it publishes n + 1 only after
-  stepping the plant, so a command landing in between counts as in time for the observer but was
-  missed; and the observer occasionally sees a command after the joint_state it released (lock
-  step: observer misses of a few 0.1 %, gateway misses 0). Slightly low when two consecutive
-  commands quantize to the same torque.
-* ``unanswered``: joint_states of the window no torque_command answered at all (arrival watched
-  for 0.5 s past the window).
-* ``achieved Hz``: joint_states per second actually seen (the realtime gateway falls behind its
-  nominal rate when a plant step overruns the period).
+* ``p50/p99 ms``: latency percentiles over the answered joint_states of the window.
+* ``late %``: the gateway's side: joint_state n + 1 carries the torque applied after sample n, which equals
+  the command answering n (clamped and quantized the way the gateway does) exactly when that command was in
+  time (within 0.6 of the period). Slightly low when two consecutive commands quantize to the same torque.
+* ``miss %``: the observer's side: answered joint_states whose command arrived after joint_state n + 1.
+* ``unanswered``: joint_states of the window no torque_command answered at all (watched 0.5 s past it).
+* ``achieved Hz``: joint_states per second actually seen.
+* ``x p50``, ``x p99``, ``x late``: the stack's figure over the floor's of the same round.
 
 Tables:
 
-1. Loop latency at 250 Hz realtime over ``--duration`` s (default 10), all samples and split into
-   the moving part (the 2 s trajectory) and the still part.
-2. Rate sweep: the same in short runs (``--sweep-duration``, default 4 s) at each of ``--rates``
-   (default 250 500 750 1000 Hz). Conclusion: the highest rate whose miss fraction is below 1 %
-   with below 1 % of the samples unanswered, and the same by the gateway's record (gw miss %).
-3. CPU per service during the 250 Hz window: utime + stime from ``/proc/<pid>/stat`` (clock ticks,
-   ``SC_CLK_TCK``) at the start and end of the window, as a percentage of one core. ``bench
-   process`` is this process (``/proc/self``): supervisor, Zenoh router *and* the observer session.
-   ``other processes``: the same over every other process of the machine (those alive at the end
-   of the window; ones that exited during it are missed): load from outside the stack, which skews
-   every number here, shows up there. ``whole machine``: stack + others, out of ``nproc`` x 100 %.
-4. Lock-step speed: ``gateway.mode = "lockstep"`` (the gateway advances one sample as soon as the
-   command answering the last one arrives), samples per wall second over ``--lockstep-duration`` s
-   (default 5) from the seq advance, and real-time factor = (samples/s) / sample_rate_hz.
+1. Floor and stack side by side, one row per QoS, rate and round, with the ratios.
+2. CPU per process during each window (utime + stime from ``/proc/<pid>/stat``, % of one core; ``bench
+   process`` is this process: the router and the observer), and ``other processes``: the rest of the
+   machine, load from outside the bench.
+3. Lock-step speed (``gateway.mode = "lockstep"``, 250 Hz): samples per wall second, real-time factor.
 
-Default total run time is about 55-60 s (six stacks, each a few seconds to start and stop). With ``--json``
-all rows are printed as one JSON list, each row with a ``table`` key.
+``--realtime PRIORITY`` runs everything under SCHED_FIFO (the loop then gets a core whenever it is runnable,
+ahead of the machine's other load): what the loop costs, rather than how long the machine's load delays it.
+
+With ``--json`` all rows are printed as one JSON list, each row with a ``table`` key. Default run time is
+about 2-3 minutes on an idle 2-core machine (a stack takes seconds to start).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -83,11 +76,13 @@ from armscale.deploy.config import DeploymentConfig
 from armscale.deploy.supervisor import Supervisor
 from armscale.gateway.sim.plant import TorqueActuator
 from armscale.shared.keys import Keys
+from armscale.shared.loop_qos import LoopQos
 from armscale.shared.profiles import load_profile, load_robot
 from armscale.shared.schemas.codec import DecodeError, decode
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.joint_state import JointState
-from armscale.shared.zenoh_session import open_session
+from armscale.shared.zenoh_security import open_router
+from armscale.shared.zenoh_session import ZenohSettings, open_session
 
 ROBOT = "justina"
 PROFILE = load_profile(ROBOT)
@@ -95,27 +90,24 @@ N_JOINTS = len(PROFILE.home_pose)
 ACTUATOR = TorqueActuator(load_robot(PROFILE).effort_limit, PROFILE.torque_bits)
 """The gateway's clamp and quantization, to check which command it actually applied."""
 GOAL = [0.4, 0.1, 0.1, 1.0, 0.1, 0.6, -0.3]
-MISS_LIMIT = 0.01
-"""A rate is sustained when under this fraction of samples miss (and under this fraction go unanswered)."""
-START_TIMEOUT_S = 60.0
+START_TIMEOUT_S = 120.0
 FLOWING_COMMANDS = 50
 """Commands seen before the window opens: the loop is closed and past its first-sample start-up costs."""
 GRACE_S = 0.5
 """After the window, how long answers to its last joint_states are still collected."""
+FLOOR = Path(__file__).resolve().with_name("loop_floor.py")
+QOS_VARIANTS: dict[str, LoopQos] = {
+    "deployment": LoopQos(),
+    "zenoh-default": LoopQos(express=False, priority="data", congestion_control="drop"),
+    "express": LoopQos(express=True, priority="data", congestion_control="drop"),
+    "real_time": LoopQos(express=False, priority="real_time", congestion_control="drop"),
+    "block": LoopQos(express=True, priority="real_time", congestion_control="block"),
+}
+"""``--qos`` names: the deployment's default (express, real-time, drop), Zenoh's own, and one change at a time."""
 
 
 # --------------------------------------------------------------------------------------------------
-# One stack run
-
-
-def _config(port: int, **gateway: Any) -> DeploymentConfig:
-    endpoint = f"tcp/127.0.0.1:{port}"
-    return DeploymentConfig.model_validate({
-        "robot": ROBOT,
-        "zenoh": {"connect": [endpoint]},
-        "supervisor": {"router_listen": [endpoint]},
-        "gateway": gateway,
-    })
+# One run
 
 
 def _cpu_ticks(pid: int | str) -> int | None:
@@ -128,11 +120,8 @@ def _cpu_ticks(pid: int | str) -> int | None:
 
 
 def _all_cpu_ticks() -> dict[int, int]:
-    """pid -> utime + stime of every process now.
-
-    Per process rather than /proc/stat's machine totals: those are sampled at the timer tick, and a
-    stack that wakes for well under a tick at a time shows there as a fraction of what it used.
-    """
+    """pid -> utime + stime of every process now (per process: /proc/stat's totals are sampled at the timer
+    tick, and a loop that wakes for well under a tick at a time shows there as a fraction of what it used)."""
     ticks: dict[int, int] = {}
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -152,16 +141,21 @@ class Decoded:
 
 @dataclass
 class Capture:
-    """What the observer saw during one run, raw: (perf_counter arrival, payload) per message."""
+    """What the observer saw during one run, raw: (perf_counter arrival, payload) per message.
 
+    ``applied``: the torque the gateway applies for a command's torque (the stack's clamp and quantization;
+    the floor's gateway applies it as it is).
+    """
+
+    kind: str
     rate_hz: float
-    mode: str
+    qos: str
     t0: float
     t1: float
     states: list[tuple[float, bytes]]
     commands: list[tuple[float, bytes]]
+    applied: Callable[[np.ndarray], np.ndarray]
     cpu: dict[str, dict[str, Any]] = field(default_factory=dict)
-    restarts: dict[str, int] = field(default_factory=dict)
     others_s: float | None = None
     decoded: Decoded | None = None
 
@@ -184,68 +178,114 @@ class _Log:
             return "".join(self.lines[-n:])
 
 
-def run_stack(rate_hz: float, mode: str, duration_s: float) -> Capture:
+class _Observer:
+    """The observer's subscriptions, and the CPU of the processes under test over the window."""
+
+    def __init__(self, session: Any, keys: Keys) -> None:
+        self.states: list[tuple[float, bytes]] = []
+        self.commands: list[tuple[float, bytes]] = []
+        clock = time.perf_counter
+        self.subscribers = [
+            session.declare_subscriber(keys.joint_state, lambda s: self.states.append((clock(), s.payload.to_bytes()))),
+            session.declare_subscriber(keys.torque_command,
+                                       lambda s: self.commands.append((clock(), s.payload.to_bytes()))),
+        ]
+
+    def wait_flowing(self) -> None:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while len(self.commands) < FLOWING_COMMANDS:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"no torque commands within {START_TIMEOUT_S:.0f} s")
+            time.sleep(0.05)
+
+    def window(self, kind: str, rate_hz: float, qos: str, pids: dict[str, int], duration_s: float,
+               applied: Callable[[np.ndarray], np.ndarray]) -> Capture:
+        named: dict[str, int | str] = {**pids, "bench process": "self"}
+        ticks0 = {name: _cpu_ticks(pid) for name, pid in named.items()}
+        all0 = _all_cpu_ticks()
+        t0 = time.perf_counter()
+        time.sleep(duration_s)
+        t1 = time.perf_counter()
+        all1 = _all_cpu_ticks()
+        ticks1 = {name: _cpu_ticks(pid) for name, pid in named.items()}
+        time.sleep(GRACE_S)
+        for subscriber in self.subscribers:
+            subscriber.undeclare()
+        hz = os.sysconf("SC_CLK_TCK")
+        cpu: dict[str, dict[str, Any]] = {}
+        for name in named:
+            a, b = ticks0[name], ticks1[name]
+            seconds = None if a is None or b is None else (b - a) / hz
+            cpu[name] = {"cpu_s": seconds, "cpu_pct": None if seconds is None else 100.0 * seconds / (t1 - t0)}
+        ours = {os.getpid(), *pids.values()}
+        others = sum(ticks - all0.get(pid, 0) for pid, ticks in all1.items() if pid not in ours) / hz
+        return Capture(kind, rate_hz, qos, t0, t1, list(self.states), list(self.commands), applied, cpu, others)
+
+
+def _stack_applied(tau: np.ndarray) -> np.ndarray:
+    return ACTUATOR.apply(tau)[0]
+
+
+def run_stack(rate_hz: float, qos: str, mode: str, duration_s: float) -> Capture:
     """Start a stack, close the loop, put the goal, observe ``duration_s`` s, stop the stack."""
-    config = _config(free_port(), mode=mode, plant={"sample_rate_hz": rate_hz})
-    keys = Keys(ROBOT)
-    states: list[tuple[float, bytes]] = []
-    commands: list[tuple[float, bytes]] = []
-    clock = time.perf_counter
-
-    def on_state(sample: Any) -> None:
-        states.append((clock(), sample.payload.to_bytes()))
-
-    def on_command(sample: Any) -> None:
-        commands.append((clock(), sample.payload.to_bytes()))
-
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    config = DeploymentConfig.model_validate({
+        "robot": ROBOT,
+        "zenoh": {"connect": [endpoint], "loop": QOS_VARIANTS[qos].model_dump()},
+        "supervisor": {"router_listen": [endpoint]},
+        "gateway": {"mode": mode, "plant": {"sample_rate_hz": rate_hz}},
+        # A loaded machine starts Pinocchio slowly and now and then stalls a loop for a few periods: the
+        # supervisor must not restart a service mid-window for it (that is #12's busy-machine bench).
+        "heartbeat": {"startup_grace_s": START_TIMEOUT_S, "stall_periods": 20},
+    })
     log = _Log()
     try:
         with Supervisor(config, log_sink=log) as supervisor, open_session(config.zenoh) as session:
-            subscribers = [
-                session.declare_subscriber(keys.joint_state, on_state),
-                session.declare_subscriber(keys.torque_command, on_command),
-            ]
+            observer = _Observer(session, Keys(ROBOT))
             client = StackClient(session, ROBOT)
             client.wait_for(SERVICES, timeout_s=START_TIMEOUT_S)
-            deadline = time.monotonic() + START_TIMEOUT_S
-            while len(commands) < FLOWING_COMMANDS:
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"no torque commands within {START_TIMEOUT_S:.0f} s of the services being up")
-                time.sleep(0.05)
-
+            observer.wait_flowing()
             pids = {name: pid for name, pid in supervisor.pids().items() if pid is not None}
-            pids_named: dict[str, int | str] = {**pids, "bench process": "self"}
             client.put_goal(GOAL)
-            ticks0 = {name: _cpu_ticks(pid) for name, pid in pids_named.items()}
-            all0 = _all_cpu_ticks()
-            t0 = clock()
-            time.sleep(duration_s)
-            t1 = clock()
-            all1 = _all_cpu_ticks()
-            ticks1 = {name: _cpu_ticks(pid) for name, pid in pids_named.items()}
-            time.sleep(GRACE_S)
-            for subscriber in subscribers:
-                subscriber.undeclare()
+            capture = observer.window("stack", rate_hz, qos, pids, duration_s, _stack_applied)
             restarts = supervisor.restart_counts
     except Exception:
         sys.stderr.write(f"--- last service output ---\n{log.tail()}")
         raise
-
-    hz = os.sysconf("SC_CLK_TCK")
-    wall = t1 - t0
-    cpu: dict[str, dict[str, Any]] = {}
-    for name, pid in pids_named.items():
-        a, b = ticks0[name], ticks1[name]
-        seconds = None if a is None or b is None else (b - a) / hz
-        cpu[name] = {
-            "pid": os.getpid() if pid == "self" else pid, "cpu_s": seconds,
-            "cpu_pct": None if seconds is None else 100.0 * seconds / wall,
-        }
     if any(restarts.values()):
         print(f"warning: services restarted during the {rate_hz:g} Hz {mode} run: {restarts}", file=sys.stderr)
-    ours = {os.getpid(), *pids.values()}
-    others = sum(ticks - all0.get(pid, 0) for pid, ticks in all1.items() if pid not in ours) / hz
-    return Capture(rate_hz, mode, t0, t1, list(states), list(commands), cpu, restarts, others)
+    return capture
+
+
+@contextmanager
+def _floor_processes(endpoint: str, rate_hz: float, qos: LoopQos) -> Iterator[dict[str, int]]:
+    processes: dict[str, subprocess.Popen[bytes]] = {}
+    try:
+        for role in ("controller", "estimator", "gateway"):  # the gateway last: its first sample finds the others
+            processes[role] = subprocess.Popen([
+                sys.executable, str(FLOOR), role, "--connect", endpoint, "--robot", ROBOT, "--rate", str(rate_hz),
+                "--joints", str(N_JOINTS), "--qos", json.dumps(qos.model_dump()),
+            ])
+        yield {f"floor {role}": process.pid for role, process in processes.items()}
+    finally:
+        for process in processes.values():
+            process.terminate()
+        for process in processes.values():
+            try:
+                process.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def run_floor(rate_hz: float, qos: str, duration_s: float) -> Capture:
+    """The three relays through a router in this process; observe ``duration_s`` s once answers flow."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_router([endpoint], None, ROBOT), open_session(ZenohSettings(connect=[endpoint])) as session:
+        observer = _Observer(session, Keys(ROBOT))
+        with _floor_processes(endpoint, rate_hz, QOS_VARIANTS[qos]) as pids:
+            observer.wait_flowing()
+            return observer.window("floor", rate_hz, qos, pids, duration_s, lambda tau: tau)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -282,21 +322,14 @@ def _ms(values: np.ndarray, q: float) -> float | None:
     return float(np.percentile(values, q)) * 1e3 if values.size else None
 
 
-def latency_stats(capture: Capture, start: float | None = None, end: float | None = None) -> dict[str, Any]:
-    """Latency, misses and unanswered samples of the joint_states that arrived in [start, end].
-
-    Besides the observer's miss (command after the next joint_state), the gateway's own record is
-    checked: joint_state n + 1 carries the torque applied after sample n, which equals the command
-    answering n, clamped and quantized as the gateway does, exactly when that command was in time.
-    """
+def latency_stats(capture: Capture) -> dict[str, Any]:
+    """Latency, late and missed commands and unanswered samples of the joint_states of the window."""
     data = decoded(capture)
     states, answers = data.states, data.answers
-    lo = capture.t0 if start is None else start
-    hi = capture.t1 if end is None else end
     period = 1.0 / capture.rate_hz
-    window = sorted(seq for seq, (t, _) in states.items() if lo <= t <= hi)
+    window = sorted(seq for seq, (t, _) in states.items() if capture.t0 <= t <= capture.t1)
     latencies: list[float] = []
-    late = unanswered = gw_checked = gw_late = 0
+    missed = unanswered = checked = late = 0
     for seq in window:
         arrival = states[seq][0]
         answer = answers.get(seq)
@@ -306,40 +339,50 @@ def latency_stats(capture: Capture, start: float | None = None, end: float | Non
         latencies.append(answer[0] - arrival)
         following = states.get(seq + 1)
         if answer[0] > (arrival + period if following is None else following[0]):  # lost n+1: its nominal time
-            late += 1
+            missed += 1
         if following is not None:
-            gw_checked += 1
-            expected, _ = ACTUATOR.apply(answer[1])
-            if not np.allclose(following[1], expected, rtol=0.0, atol=1e-9):
-                gw_late += 1
+            checked += 1
+            if not np.allclose(following[1], capture.applied(answer[1]), rtol=0.0, atol=1e-9):
+                late += 1
     lat = np.asarray(latencies)
     span = states[window[-1]][0] - states[window[0]][0] if len(window) > 1 else 0.0
     return {
-        "rate_hz": capture.rate_hz, "samples": len(window),
-        "achieved_hz": (window[-1] - window[0]) / span if span > 0 else None,
-        "p50_ms": _ms(lat, 50), "p90_ms": _ms(lat, 90), "p99_ms": _ms(lat, 99),
-        "max_ms": float(lat.max()) * 1e3 if lat.size else None,
-        "mean_ms": float(lat.mean()) * 1e3 if lat.size else None,
-        "miss_pct": 100.0 * late / lat.size if lat.size else None, "misses": late,
-        "gw_miss_pct": 100.0 * gw_late / gw_checked if gw_checked else None, "gw_misses": gw_late,
-        "unanswered": unanswered, "unanswered_pct": 100.0 * unanswered / len(window) if window else None,
+        "samples": len(window), "achieved_hz": (window[-1] - window[0]) / span if span > 0 else None,
+        "p50_ms": _ms(lat, 50), "p99_ms": _ms(lat, 99), "max_ms": float(lat.max()) * 1e3 if lat.size else None,
+        "late_pct": 100.0 * late / checked if checked else None,
+        "miss_pct": 100.0 * missed / lat.size if lat.size else None,
+        "unanswered": unanswered,
     }
 
 
-def move_duration_s(mean_speed: float) -> float:
-    """How long the grasp move takes from the home pose (the controller's quintic duration rule)."""
-    home = np.asarray(PROFILE.home_pose)
-    return float(np.max(np.abs(np.asarray(GOAL) - home))) / mean_speed
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None or b <= 0 else a / b
 
 
-def sustained(row: dict[str, Any], miss_key: str = "miss_pct") -> bool:
-    miss, unanswered = row[miss_key], row["unanswered_pct"]
-    return miss is not None and unanswered is not None and miss < 100 * MISS_LIMIT and unanswered < 100 * MISS_LIMIT
+def compared(floor: Capture, stack: Capture, round_: int) -> dict[str, Any]:
+    """One row of table 1: the floor's and the stack's figures and the stack's over the floor's."""
+    f, s = latency_stats(floor), latency_stats(stack)
+    row: dict[str, Any] = {"qos": stack.qos, "rate_hz": stack.rate_hz, "round": round_}
+    row |= {f"floor_{k}": v for k, v in f.items()} | {f"stack_{k}": v for k, v in s.items()}
+    row |= {"x_p50": _ratio(s["p50_ms"], f["p50_ms"]), "x_p99": _ratio(s["p99_ms"], f["p99_ms"]),
+            "x_late": _ratio(s["late_pct"], f["late_pct"])}
+    return row
+
+
+def cpu_rows(capture: Capture, round_: int) -> list[dict[str, Any]]:
+    base = {"qos": capture.qos, "rate_hz": capture.rate_hz, "round": round_, "kind": capture.kind}
+    rows = [{**base, "process": name, **values} for name, values in capture.cpu.items()]
+    total = sum(r["cpu_s"] for r in rows if r["cpu_s"] is not None)
+    wall = capture.t1 - capture.t0
+    rows.append({**base, "process": "total", "cpu_s": total, "cpu_pct": 100.0 * total / wall})
+    if capture.others_s is not None:
+        rows.append({**base, "process": "other processes", "cpu_s": capture.others_s,
+                     "cpu_pct": 100.0 * capture.others_s / wall})
+    return rows
 
 
 def lockstep_stats(capture: Capture) -> dict[str, Any]:
     window = sorted((t, seq) for seq, (t, _) in decoded(capture).states.items() if capture.t0 <= t <= capture.t1)
-    stats = latency_stats(capture)
     (ta, sa), (tb, sb) = window[0], window[-1]
     samples_per_s = (sb - sa) / (tb - ta)
     cycles = np.diff([t for t, _ in window])
@@ -347,42 +390,38 @@ def lockstep_stats(capture: Capture) -> dict[str, Any]:
         "rate_hz": capture.rate_hz, "window_s": capture.t1 - capture.t0, "samples": sb - sa,
         "samples_per_s": samples_per_s, "real_time_factor": samples_per_s / capture.rate_hz,
         "cycle_p50_ms": _ms(cycles, 50), "cycle_p99_ms": _ms(cycles, 99),
-        "latency_p50_ms": stats["p50_ms"], "unanswered": stats["unanswered"],
+        "latency_p50_ms": latency_stats(capture)["p50_ms"],
     }
 
 
 # --------------------------------------------------------------------------------------------------
 # Tables
 
-LATENCY_COLUMNS = [
-    Column("part", "part"),
+COMPARE_COLUMNS = [
+    Column("qos", "qos"),
     Column("rate_hz", "rate Hz", ".0f"),
-    Column("samples", "samples", "d"),
-    Column("achieved_hz", "achieved Hz", ".1f"),
-    Column("p50_ms", "p50 ms", ".2f"),
-    Column("p90_ms", "p90 ms", ".2f"),
-    Column("p99_ms", "p99 ms", ".2f"),
-    Column("max_ms", "max ms", ".2f"),
-    Column("miss_pct", "miss %", ".2f"),
-    Column("gw_miss_pct", "gw miss %", ".2f"),
-    Column("unanswered", "unanswered", "d"),
-]
-SWEEP_COLUMNS = [
-    Column("rate_hz", "rate Hz", ".0f"),
-    Column("period_ms", "period ms", ".2f"),
-    Column("samples", "samples", "d"),
-    Column("achieved_hz", "achieved Hz", ".1f"),
-    Column("p50_ms", "p50 ms", ".2f"),
-    Column("p99_ms", "p99 ms", ".2f"),
-    Column("max_ms", "max ms", ".2f"),
-    Column("miss_pct", "miss %", ".2f"),
-    Column("gw_miss_pct", "gw miss %", ".2f"),
-    Column("unanswered", "unanswered", "d"),
-    Column("sustained", "sustained"),
+    Column("round", "round", "d"),
+    Column("floor_achieved_hz", "floor Hz", ".0f"),
+    Column("floor_p50_ms", "floor p50", ".2f"),
+    Column("floor_p99_ms", "floor p99", ".2f"),
+    Column("floor_late_pct", "floor late %", ".2f"),
+    Column("floor_miss_pct", "floor miss %", ".2f"),
+    Column("stack_achieved_hz", "stack Hz", ".0f"),
+    Column("stack_p50_ms", "stack p50", ".2f"),
+    Column("stack_p99_ms", "stack p99", ".2f"),
+    Column("stack_late_pct", "stack late %", ".2f"),
+    Column("stack_miss_pct", "stack miss %", ".2f"),
+    Column("stack_unanswered", "stack unans.", "d"),
+    Column("x_p50", "x p50", ".2f"),
+    Column("x_p99", "x p99", ".2f"),
+    Column("x_late", "x late", ".1f"),
 ]
 CPU_COLUMNS = [
+    Column("qos", "qos"),
+    Column("rate_hz", "rate Hz", ".0f"),
+    Column("round", "round", "d"),
+    Column("kind", "run"),
     Column("process", "process"),
-    Column("pid", "pid", "d"),
     Column("cpu_s", "cpu s", ".2f"),
     Column("cpu_pct", "CPU % of one core", ".1f"),
 ]
@@ -395,90 +434,61 @@ LOCKSTEP_COLUMNS = [
     Column("cycle_p50_ms", "cycle p50 ms", ".2f"),
     Column("cycle_p99_ms", "cycle p99 ms", ".2f"),
     Column("latency_p50_ms", "latency p50 ms", ".2f"),
-    Column("unanswered", "timeouts", "d"),
 ]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=10.0, help="seconds of the 250 Hz latency window (10)")
-    parser.add_argument(
-        "--rates", type=float, nargs="+", default=[250.0, 500.0, 750.0, 1000.0],
-        help="sample rates of the sweep, Hz (250 500 750 1000)",
-    )
-    parser.add_argument("--sweep-duration", type=float, default=4.0, help="seconds per sweep run (4)")
-    parser.add_argument("--lockstep-duration", type=float, default=5.0, help="seconds of the lock-step window (5)")
+    parser.add_argument("--rates", type=float, nargs="+", default=[250.0, 500.0, 1000.0],
+                        help="sample rates, Hz (250 500 1000)")
+    parser.add_argument("--duration", type=float, default=6.0, help="seconds of each window (6)")
+    parser.add_argument("--rounds", type=int, default=1, help="floor + stack pairs per rate and QoS (1)")
+    parser.add_argument("--qos", nargs="+", choices=sorted(QOS_VARIANTS), default=["deployment"],
+                        help="loop QoS variants to run (deployment)")
+    parser.add_argument("--lockstep-duration", type=float, default=5.0,
+                        help="seconds of the lock-step window; 0: none (5)")
+    parser.add_argument("--realtime", type=int, default=None, metavar="PRIORITY",
+                        help="run this process, and so every process it starts, floor and stack alike, under "
+                        "SCHED_FIFO at PRIORITY (needs CAP_SYS_NICE); default: the normal scheduler")
     parser.add_argument("--json", action="store_true", help="print one JSON list of rows (with a 'table' key)")
     args = parser.parse_args()
+    if args.realtime is not None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime))  # inherited across fork and exec
     started = time.perf_counter()
 
     def progress(text: str) -> None:
         print(f"[{time.perf_counter() - started:5.1f} s] {text}", file=sys.stderr, flush=True)
 
-    progress(f"250 Hz realtime, {args.duration:g} s window")
-    main_run = run_stack(250.0, "realtime", args.duration)
-    move_s = move_duration_s(DeploymentConfig().controller.mean_speed)
-    split = main_run.t0 + move_s
-    latency_rows = [{"part": "all", **latency_stats(main_run)}]
-    if args.duration > move_s:  # else the whole window is the move
-        latency_rows += [
-            {"part": f"moving (0-{move_s:g} s)", **latency_stats(main_run, end=split)},
-            {"part": f"still ({move_s:g}-{args.duration:g} s)", **latency_stats(main_run, start=split)},
-        ]
-    wall = main_run.t1 - main_run.t0
-    cpu_rows = [{"process": name, **values} for name, values in main_run.cpu.items()]
-    total_s = sum(r["cpu_s"] for r in cpu_rows if r["cpu_s"] is not None)
-    cpu_rows.append({"process": "stack total", "pid": None, "cpu_s": total_s, "cpu_pct": 100.0 * total_s / wall})
-    if main_run.others_s is not None:
-        others, busy = main_run.others_s, main_run.others_s + total_s
-        cpu_rows.append({"process": "other processes", "pid": None, "cpu_s": others, "cpu_pct": 100.0 * others / wall})
-        cpu_rows.append({"process": "whole machine", "pid": None, "cpu_s": busy, "cpu_pct": 100.0 * busy / wall})
-
-    sweep_rows: list[dict[str, Any]] = []
-    for rate in args.rates:
-        progress(f"{rate:g} Hz realtime, {args.sweep_duration:g} s window")
-        row = latency_stats(run_stack(rate, "realtime", args.sweep_duration))
-        row["period_ms"] = 1e3 / rate
-        row["sustained"] = "yes" if sustained(row) else "no"
-        sweep_rows.append(row)
-    best = max((r["rate_hz"] for r in sweep_rows if r["sustained"] == "yes"), default=None)
-    best_gw = max((r["rate_hz"] for r in sweep_rows if sustained(r, "gw_miss_pct")), default=None)
-    limit = f"{100 * MISS_LIMIT:g} %"
-    tried = f"none of {', '.join(f'{r:g}' for r in args.rates)} Hz"
-    conclusion = (
-        f"Highest rate sustained (miss < {limit}, unanswered < {limit}): "
-        f"{tried if best is None else f'{best:g} Hz'}; "
-        f"by the gateway's record (gw miss < {limit}): {tried if best_gw is None else f'{best_gw:g} Hz'}"
-    )
-
-    progress(f"250 Hz lockstep, {args.lockstep_duration:g} s window")
-    lockstep_rows = [lockstep_stats(run_stack(250.0, "lockstep", args.lockstep_duration))]
-    progress("done")
+    compare: list[dict[str, Any]] = []
+    cpu: list[dict[str, Any]] = []
+    for round_ in range(1, args.rounds + 1):
+        for qos in args.qos:
+            for rate in args.rates:
+                progress(f"round {round_}, qos {qos}, {rate:g} Hz: floor, then stack, {args.duration:g} s each")
+                floor = run_floor(rate, qos, args.duration)
+                stack = run_stack(rate, qos, "realtime", args.duration)
+                compare.append(compared(floor, stack, round_))
+                cpu += cpu_rows(floor, round_) + cpu_rows(stack, round_)
+    lockstep = []
+    if args.lockstep_duration > 0:
+        progress(f"250 Hz lockstep, {args.lockstep_duration:g} s window")
+        lockstep = [lockstep_stats(run_stack(250.0, "deployment", "lockstep", args.lockstep_duration))]
+    progress(f"done; load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
     if args.json:
-        rows = [
-            *({"table": "latency_250hz", **r} for r in latency_rows),
-            *({"table": "rate_sweep", **r} for r in sweep_rows),
-            {
-                "table": "rate_sweep_conclusion", "highest_sustained_rate_hz": best,
-                "highest_sustained_rate_gw_hz": best_gw, "miss_limit_pct": 100 * MISS_LIMIT,
-            },
-            *({"table": "cpu_250hz", **r} for r in cpu_rows),
-            *({"table": "lockstep", **r} for r in lockstep_rows),
-        ]
+        rows = [*({"table": "floor_vs_stack", **r} for r in compare), *({"table": "cpu", **r} for r in cpu),
+                *({"table": "lockstep", **r} for r in lockstep)]
         emit(json_safe(rows), [], True)
         return
-    cores = os.cpu_count()
     sections = [
-        (f"1. Loop latency, joint_state -> torque_command, 250 Hz realtime, {args.duration:g} s "
-         f"(grasp goal put at 0 s)", format_table(latency_rows, LATENCY_COLUMNS)),
-        (f"2. Rate sweep, realtime, {args.sweep_duration:g} s per rate",
-         format_table(sweep_rows, SWEEP_COLUMNS) + "\n" + conclusion),
-        (f"3. CPU during the 250 Hz window ({wall:.1f} s, {cores} cores on this machine)",
-         format_table(cpu_rows, CPU_COLUMNS)),
-        (f"4. Lock-step speed vs real time, {args.lockstep_duration:g} s", format_table(lockstep_rows,
-                                                                                     LOCKSTEP_COLUMNS)),
+        (f"1. Loop latency, joint_state -> torque_command, floor and stack, {args.duration:g} s each, ms",
+         format_table(compare, COMPARE_COLUMNS)),
+        (f"2. CPU per process during each window ({os.cpu_count()} cores on this machine)",
+         format_table(cpu, CPU_COLUMNS)),
     ]
+    if lockstep:
+        sections.append((f"3. Lock-step speed vs real time, {args.lockstep_duration:g} s",
+                         format_table(lockstep, LOCKSTEP_COLUMNS)))
     print("\n\n".join(f"{title}\n{table}" for title, table in sections))
 
 

@@ -15,6 +15,9 @@ How to read it:
 * ``real-time factor`` = sim s / wall s. Above 1 the simulation runs faster than the real arm
   would. Lock-step tests and benchmarks want it large; a networked run paced by a 250 Hz gateway
   needs the ``simulate.run`` factor (where the estimator dominates) above 1 with margin.
+* ``cpu s``, ``cpu real-time factor`` (``simulate.run``): the run's CPU time (``time.process_time``) and sim s
+  over it: what one core of this machine gives when nothing else wants it. On a loaded machine the wall-clock
+  factor measures the load; this one does not.
 * ``rk4 substeps``: RK4 steps inside one sample (the plant shortens them for stiff damping);
   ``us/tick``: wall time per sample.
 """
@@ -41,6 +44,8 @@ COLUMNS = [
     Column("wall_s", "wall s", ".3f"),
     Column("us_per_tick", "us/tick", ".1f"),
     Column("real_time_factor", "real-time factor", ".2f"),
+    Column("cpu_s", "cpu s", ".3f"),
+    Column("cpu_real_time_factor", "cpu real-time factor", ".2f"),
 ]
 
 
@@ -65,11 +70,12 @@ def plant_only(robot: str, duration_s: float) -> dict[str, Any]:
 def full_run(robot: str, duration_s: float, method: str | None) -> dict[str, Any]:
     estimator = {} if method is None else {"method": method}
     config = SimulationConfig(robot=robot, duration_s=duration_s, estimator=estimator)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     result, warnings = run_quietly(config)
-    wall = time.perf_counter() - t0
-    row = speed_row(robot, "simulate.run", config.estimator.method, len(result.trace.t), result.trace.t[-1], wall)
-    row["warnings"] = warnings
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    sim = result.trace.t[-1]
+    row = speed_row(robot, "simulate.run", config.estimator.method, len(result.trace.t), sim, wall)
+    row |= {"warnings": warnings, "cpu_s": cpu, "cpu_real_time_factor": sim / cpu}
     return row
 
 

@@ -102,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     with session:
         context = ServiceContext(session, Keys(config.robot), profile, robot, config.heartbeat,
                                  config.gateway.plant.sample_rate_hz, log, local_beats=_supervisor_pipe(),
-                                 watch_router=config.zenoh.mode == "client")
+                                 watch_router=config.zenoh.mode == "client", loop_qos=config.zenoh.loop)
         code = BUILDERS[args.service](context, config).run(stop)
     end_process(code)
 

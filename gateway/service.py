@@ -80,7 +80,7 @@ class GatewayService:
             self.log.warning("mode lockstep needs a simulated arm; %s runs in real time", self.hardware.describe())
         session, keys = self.context.session, self.context.keys
         with ExitStack() as stack:
-            publisher = stack.enter_context(session.declare_publisher(keys.joint_state))
+            publisher = stack.enter_context(self.context.loop_publisher(keys.joint_state))
             stack.enter_context(session.declare_subscriber(keys.torque_command,
                                                            self.commands.callback(keys.torque_command)))
             # Grasp/release requests get a queue of their own, so that no flood of commands can push one out.

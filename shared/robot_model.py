@@ -81,6 +81,7 @@ class RobotModel:
         self.joint_names: list[str] = list(self.model.names[1:])
 
         self.damping = np.array(self.model.damping, dtype=float)
+        self._below_diagonal = np.tril_indices(self.model.nv, -1)
         if effort_limits is not None:
             limits = np.asarray(effort_limits, dtype=float)
             if limits.shape != (self.n,) or not np.all(np.isfinite(limits)) or np.any(limits <= 0):
@@ -162,13 +163,24 @@ class RobotModel:
         if self._continuous:
             raise RobotModelError("analytic ABA derivatives need coordinates with nq == nv")
         ddq_dq, ddq_dv, minv = pin.computeABADerivatives(self.model, self.data, q, v, tau - self.damping * v)
-        minv = np.triu(minv) + np.triu(minv, 1).T
+        minv = self._symmetric(minv)
         return ddq_dq.copy(), ddq_dv - minv * self.damping[np.newaxis, :], minv
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q) (n, n) from CRBA, symmetrised (Pinocchio fills the upper triangle)."""
-        upper = pin.crba(self.model, self.data, self.configuration(q))
-        return np.triu(upper) + np.triu(upper, 1).T
+        return self._symmetric(pin.crba(self.model, self.data, self.configuration(q)))
+
+    def _symmetric(self, upper: np.ndarray) -> np.ndarray:
+        """A new (n, n) matrix: ``upper``'s upper triangle, mirrored below the diagonal (what is there is ignored).
+
+        ``+ 0.0`` makes a -0.0 a 0.0, as ``triu(upper) + triu(upper, 1).T`` did: the same digits, in a tenth of
+        the time (two triu calls were a tenth of a lock-step simulate tick).
+        """
+        full = np.array(upper, dtype=float)
+        below = self._below_diagonal
+        full[below] = full.T[below]
+        full += 0.0
+        return full
 
     def inverse_dynamics(self, q: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Torque (n,) N·m for motion (q, v, a) from RNEA, damping ``B v`` included."""

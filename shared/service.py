@@ -14,7 +14,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import FrameType
 from typing import TYPE_CHECKING, NoReturn, Protocol
 
@@ -22,6 +22,7 @@ import zenoh
 
 from armscale.shared.heartbeat import HeartbeatConfig, HeartbeatPublisher, LocalBeats
 from armscale.shared.keys import Keys
+from armscale.shared.loop_qos import LoopQos
 
 if TYPE_CHECKING:
     from armscale.shared.profiles import RobotProfile
@@ -113,6 +114,7 @@ class ServiceContext:
         log: the service's logger.
         local_beats: the pipe to the supervisor, when one started this process.
         watch_router: whether the session is a client of a router, whose loss its heartbeat reports.
+        loop_qos: how the control loop's keys are put (``[zenoh.loop]``).
     """
 
     session: zenoh.Session
@@ -124,6 +126,11 @@ class ServiceContext:
     log: logging.Logger
     local_beats: LocalBeats | None = None
     watch_router: bool = False
+    loop_qos: LoopQos = field(default_factory=LoopQos)
+
+    def loop_publisher(self, key: str) -> zenoh.Publisher:
+        """A publisher on one of the control loop's keys, with the loop's QoS."""
+        return self.session.declare_publisher(key, **self.loop_qos.publisher_options())
 
     def heartbeat_publisher(self, service: str) -> HeartbeatPublisher:
         """The service's heartbeat: on Zenoh, and down the supervisor's pipe when there is one."""

@@ -11,6 +11,8 @@ from typing import Literal
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from armscale.shared.loop_qos import LoopQos
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 #: In a service's credential paths and user name, replaced by the service's name (see ZenohSettings.for_service).
@@ -107,6 +109,7 @@ class ZenohSettings(BaseModel):
     )
     tls: TlsSettings | None = Field(default=None, description="TLS, needed by tls/ endpoints; none: plain TCP.")
     user: UserPasswordSettings | None = Field(default=None, description="User/password authentication; none: off.")
+    loop: LoopQos = Field(default_factory=LoopQos, description="QoS of the control loop's keys (shared/loop_qos.py).")
 
     @field_validator("connect", "listen")
     @classmethod

@@ -50,7 +50,11 @@ def test_butterworth_sample_by_sample_equals_batch_sosfilt(cutoff, order):
     np.testing.assert_allclose(lowpass.sos, sos, rtol=0, atol=0)
     expected = signal.sosfilt(sos, x, axis=0)
     got = np.array([lowpass(row) for row in x])
-    np.testing.assert_allclose(got, expected, atol=1e-12)
+    # The same digits as sosfilt (lock-step results must not move), and from a steady state too.
+    np.testing.assert_array_equal(got, expected)
+    lowpass.reset(x[0])
+    zi = signal.sosfilt_zi(sos)[:, :, None] * x[0][None, None, :]
+    np.testing.assert_array_equal([lowpass(row) for row in x], signal.sosfilt(sos, x, axis=0, zi=zi)[0])
 
 
 def test_butterworth_has_unit_dc_gain_and_attenuates_above_cutoff():

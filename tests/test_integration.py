@@ -66,8 +66,15 @@ MALFORMED = [
 
 def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
     port = free_port()
-    with Supervisor(stack_config(port, initial_payload_kg=0.25)), plain_session(port) as session:
+    loop_qos: dict[str, set] = {key: set() for key in ("joint_state", "estimate/state", "torque_command")}
+
+    def recorded(key):
+        return lambda sample: loop_qos[key].add((sample.priority, sample.express, sample.congestion_control))
+
+    with Supervisor(stack_config(port, initial_payload_kg=0.25)), plain_session(port) as session, \
+            plain_session(port) as observer:  # apart from the garbage below, which is put with Zenoh's defaults
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
+        loop_subscribers = [observer.declare_subscriber(f"armscale/justina/{key}", recorded(key)) for key in loop_qos]
         # Garbage on every key a service listens to is dropped; the stack goes on as if nothing came.
         for key in ("goal", "sim/payload", "torque_command", "joint_state", "estimate/state", "estimate/mass"):
             for payload in MALFORMED:
@@ -78,6 +85,10 @@ def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
         assert report["robot"] == "justina" and report["v"] == 1
         assert report["mass_kg"] == pytest.approx(0.25, rel=0.02)
         assert 0 < report["std_kg"] < 0.02
+        for subscriber in loop_subscribers:
+            subscriber.undeclare()
+    # The loop's keys arrive as they were put (docs/interfaces.md): express, real-time priority, drop.
+    assert loop_qos == {key: {(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.DROP)} for key in loop_qos}
 
 
 def test_two_machines_by_config_alone():

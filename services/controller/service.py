@@ -92,7 +92,7 @@ class ControllerService:
     def run(self, stop: StopFlag) -> int:
         keys, session = self.keys, self.session
         with contextlib.ExitStack() as declared:
-            publisher = declared.enter_context(session.declare_publisher(keys.torque_command))
+            publisher = declared.enter_context(self.context.loop_publisher(keys.torque_command))
             declared.enter_context(
                 session.declare_subscriber(keys.estimate_state, self.inbox.callback(keys.estimate_state))
             )

@@ -31,8 +31,10 @@ class ButterworthLowpass:
         from scipy import signal
 
         self.cutoff_hz = cutoff_hz
-        self._sosfilt = signal.sosfilt
         self.sos = signal.butter(order, cutoff_hz, btype="low", fs=sample_rate_hz, output="sos")
+        # (b0, b1, b2, a1, a2) per section, as Python floats (a0 is 1).
+        self._sections = [(float(b0), float(b1), float(b2), float(a1), float(a2))
+                          for b0, b1, b2, _, a1, a2 in self.sos]
         self.channels = channels
         self._zi_unit = signal.sosfilt_zi(self.sos)
         self.zi = np.zeros((self.sos.shape[0], 2, channels))
@@ -45,9 +47,20 @@ class ButterworthLowpass:
             self.zi = self._zi_unit[:, :, np.newaxis] * np.asarray(value, dtype=float)[np.newaxis, np.newaxis, :]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        """Filter one sample (channels,) and return the output (channels,)."""
-        y, self.zi = self._sosfilt(self.sos, x[np.newaxis, :], axis=0, zi=self.zi)
-        return y[0]
+        """Filter one sample (channels,) and return the output (channels,).
+
+        scipy.signal.sosfilt's transposed direct form II, written out for one sample: the same operations in
+        the same order, so the same digits (tests/test_estimators.py), without sosfilt's ~100 us of argument
+        handling per call, which was the largest single cost of a lock-step simulate tick.
+        """
+        zi = self.zi
+        y = np.asarray(x, dtype=float)
+        for s, (b0, b1, b2, a1, a2) in enumerate(self._sections):
+            out = b0 * y + zi[s, 0]
+            zi[s, 0] = b1 * y - a1 * out + zi[s, 1]
+            zi[s, 1] = b2 * y - a2 * out
+            y = out
+        return y
 
 
 class WindowedSlope:
@@ -84,9 +97,10 @@ class WindowedSlope:
         a tenth of its period on average (a loaded machine, a bus cycle that overran), or that drops a
         sample, would otherwise scale every velocity by the ratio of its true period to the nominal one.
         """
-        self.buffer = np.roll(self.buffer, -1, axis=0)
+        # Shifted in place (numpy copies overlapping slices as memmove does): np.roll allocates twice a call.
+        self.buffer[:-1] = self.buffer[1:]
         self.buffer[-1] = x
-        self.stamps = np.roll(self.stamps, -1)
+        self.stamps[:-1] = self.stamps[1:]
         self.stamps[-1] = math.nan if stamp_s is None else stamp_s
         self.count += 1
         if self.count < len(self.weights):

@@ -71,7 +71,7 @@ class EstimatorService:
     def run(self, stop: StopFlag) -> int:
         keys, session = self.keys, self.session
         with contextlib.ExitStack() as declared:
-            state_pub = declared.enter_context(session.declare_publisher(keys.estimate_state))
+            state_pub = declared.enter_context(self.context.loop_publisher(keys.estimate_state))
             mass_pub = declared.enter_context(session.declare_publisher(keys.estimate_mass))
             declared.enter_context(session.declare_subscriber(keys.joint_state, self.inbox.callback(keys.joint_state)))
             declared.enter_context(session.liveliness().declare_token(keys.alive(SERVICE)))
