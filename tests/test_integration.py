@@ -69,10 +69,18 @@ def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
     loop_qos: dict[str, set] = {key: set() for key in ("joint_state", "estimate/state", "torque_command")}
 
     def recorded(key):
-        return lambda sample: loop_qos[key].add((sample.priority, sample.express, sample.congestion_control))
+        def record(sample):
+            try:
+                message = msgpack.unpackb(sample.payload.to_bytes())
+            except Exception:
+                return  # the garbage below
+            if isinstance(message, dict) and ("seq" in message or "answers_seq" in message):
+                loop_qos[key].add((str(sample.priority), sample.express, str(sample.congestion_control)))
+
+        return record
 
     with Supervisor(stack_config(port, initial_payload_kg=0.25)), plain_session(port) as session, \
-            plain_session(port) as observer:  # apart from the garbage below, which is put with Zenoh's defaults
+            plain_session(port) as observer:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
         loop_subscribers = [observer.declare_subscriber(f"armscale/justina/{key}", recorded(key)) for key in loop_qos]
         # Garbage on every key a service listens to is dropped; the stack goes on as if nothing came.
@@ -88,7 +96,8 @@ def test_plain_zenoh_client_puts_a_goal_and_queries_mass():
         for subscriber in loop_subscribers:
             subscriber.undeclare()
     # The loop's keys arrive as they were put (docs/interfaces.md): express, real-time priority, drop.
-    assert loop_qos == {key: {(zenoh.Priority.REAL_TIME, True, zenoh.CongestionControl.DROP)} for key in loop_qos}
+    expected = (str(zenoh.Priority.REAL_TIME), True, str(zenoh.CongestionControl.DROP))
+    assert loop_qos == {key: {expected} for key in loop_qos}
 
 
 def test_two_machines_by_config_alone():
