@@ -14,6 +14,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
+from armscale.deploy import tare_command
 from armscale.deploy.config import DeploymentConfig
 from armscale.services.estimator.core import METHODS
 from armscale.shared.profiles import DEFAULT_ROBOT, ProfileError, load_profile, shipped_robots
@@ -99,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "servos, for the plant behind either gateway; the estimator bounds the mass with it")
     demo.add_argument("--plot", type=Path, default=Path("armscale_demo.png"), metavar="FILE.png",
                       help="where to write the plot (default armscale_demo.png)")
+    demo.add_argument("--tare-file", type=Path, metavar="FILE",
+                      help="weigh with the tare stored in FILE (default: no tare, whatever the deployment names)")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
     gateway = commands.add_parser(
         "gateway", help="run a gateway process on its own (the supervisor normally starts it)",
@@ -118,9 +121,10 @@ def build_parser() -> argparse.ArgumentParser:
     tare = commands.add_parser(
         "tare", help="weigh the empty gripper: record the arm's residual and subtract it from now on",
         description="Queries armscale/<robot>/tare: the estimator records the empty arm while it is still, fits "
-        "what its model gets wrong, stores it (loaded again at restart) and applies it, like a kitchen scale's tare.",
+        "what its model gets wrong, stores it in the deployment's [estimator_service] tare_file (if it names one) "
+        "and applies it near the poses it was taken at. Exit 1 when refused (an object held).",
     )
-    tare.add_argument("--duration", type=float, default=2.0, help="still time to record, s (default 2)")
+    tare_command.add_arguments(tare)
     _client_options(tare)
     goal = commands.add_parser(
         "goal", help="move the arm of the running stack to a pose",
@@ -286,7 +290,7 @@ def _demo(args: argparse.Namespace) -> int:
     config = _deployment(args)
     try:
         summary = run_demo(config, DemoOptions(mass_kg=args.mass, gateway=args.gateway, actuators=args.actuators,
-                                               plot=args.plot, live=sys.stderr.isatty()))
+                                               plot=args.plot, live=sys.stderr.isatty(), tare_file=args.tare_file))
     except (ZenohUnavailableError, StackUnavailableError) as e:
         raise UsageError(str(e)) from e
     sys.stdout.write(_human_summary(summary) + f"\n  plot            {args.plot}\n")
@@ -382,10 +386,7 @@ def _client_command(args: argparse.Namespace) -> int:
                     sys.stdout.write(f"goal rejected: {result.reason}\n")
                 return 0 if result.accepted else EXIT_REJECTED
             elif args.command == "tare":
-                result = client.tare(args.duration)
-                sys.stdout.write(json.dumps(result.model_dump()) + "\n")
-                if not result.ok:
-                    raise UsageError(f"tare refused: {result.error}")
+                return tare_command.run(client, args)
             elif args.command == "payload":
                 client.put_payload(args.mass, args.com_offset, args.timeout)
                 what = f"attach {args.mass} kg" if args.mass > 0 else "release the object"
@@ -469,6 +470,11 @@ def _human_summary(summary: dict[str, object]) -> str:
         top = "unbounded" if high is None else fmt(high, " kg")
         lines.append(f"  friction bounds {fmt(summary['low_kg'])} … {top}  (the masses servo model "
                      f"{summary['friction_bounds']}'s friction leaves possible)")
+    if "tare" in summary:
+        covers = {True: "applied at this pose", False: "does not cover this pose: weighed without it",
+                  None: ""}[summary.get("tare_covers_pose")]  # type: ignore[index]
+        lines.append(f"  tare            {summary['tare']}" + (f" ({covers})" if covers else ""))
+        lines.append(f"  calibration     {summary.get('calibration', 'none')}")
     if summary.get("catalog_match") is not None:
         probability = fmt(summary.get("catalog_probability"), "", 2)
         lines.append(f"  catalog match   {summary['catalog_match']} (p = {probability})")

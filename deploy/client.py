@@ -59,9 +59,10 @@ class StackClient:
                 raise StackUnavailableError(f"the reporter answered with an invalid report: {e}") from e
         raise StackUnavailableError(f"no answer on {self.keys.mass} within {timeout_s:.1f} s (is the reporter up?)")
 
-    def tare(self, duration_s: float) -> TareResult:
-        """Ask the estimator to tare; blocks for the recording, ``duration_s`` of still samples."""
-        payload = encode(TareRequest(duration_s=duration_s))
+    def tare(self, duration_s: float, clear: bool = False) -> TareResult:
+        """Ask the estimator to tare; blocks for the recording, ``duration_s`` of still samples. ``clear``: drop the
+        tare in force (and its file) instead."""
+        payload = encode(TareRequest(duration_s=duration_s, clear=clear))
         for reply in self.session.get(self.keys.tare, payload=payload, timeout=duration_s + 10.0):
             if reply.ok is not None:
                 try:

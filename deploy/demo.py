@@ -47,6 +47,9 @@ class DemoOptions:
     settled_for_s: float = 1.0
     plot: Path | None = None
     live: bool = True
+    tare_file: Path | None = None
+    """The tare to weigh with (loaded, and replaced if one is taken meanwhile); None: none, whatever the deployment
+    names, so that a demo's result never depends on a tare some earlier run left."""
 
 
 @dataclass
@@ -82,6 +85,10 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
     """Run the demo and return its summary (the fields of ``armscale simulate --json``)."""
     profile = load_profile(config.robot)
     config = config.model_copy(deep=True)
+    if options.tare_file is None and config.estimator_service.tare_file is not None and options.live:
+        sys.stderr.write(f"  weighing without the deployment's tare ({config.estimator_service.tare_file}); "
+                         "--tare-file uses one\n")
+    config.estimator_service.tare_file = options.tare_file
     keys = Keys(config.robot)
     n = len(profile.grasp_pose)
     recorder = _Recorder(n)
@@ -139,6 +146,9 @@ def _summarize_demo(config: DeploymentConfig, options: DemoOptions, recorder: _R
         error_pct=None if final.mass_kg is None or options.mass_kg <= 0
         else round(100.0 * (final.mass_kg - options.mass_kg) / options.mass_kg, 5),
         report_state=final.state,
+        tare=final.tare,
+        tare_covers_pose=final.tare_covers_pose,
+        calibration=final.calibration,
         method=config.estimator.method,
         robot=config.robot,
         gateway=options.gateway,

@@ -31,6 +31,8 @@ STOP_BAND_RAD = 0.005
 over the run's last second) for the rest of the run: about 3 encoder counts, so that the dither of a light
 arm under quantized torque and encoder noise (Katana: ±1-2 counts) counts as rest, as a step response's
 settling band does."""
+TARE_OF_THE_RUN = "the run's empty pass"
+"""The tare ``--tare`` takes: stored nowhere, fitted on a pass over the same poses with nothing held."""
 SETTLE_BAND = 0.02
 """The estimate has settled once it stays within ±2% of the true mass."""
 
@@ -152,10 +154,12 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
     grasp = profile.grasp_point()
     estimator = MassEstimator(
         nominal, profile.smo_lambda, profile.smo_alpha, grasp, config.estimator, plant.dt, goal,
-        tare=None if tare is None else TareCorrection(nominal, tare), servos=profile.servos,
+        tare=None if tare is None else TareCorrection(nominal, tare, config.estimator.tare_radius_rad),
+        servos=profile.servos,
     )
     if record_tare:
         estimator.start_tare()
+    tare_name = "none" if tare is None else TARE_OF_THE_RUN
     controller = PDGravityController(nominal, np.array(profile.kp), np.array(profile.kd), grasp)
     trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s)
 
@@ -193,7 +197,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
         trace.std.append(tick.std_kg)
         trace.reason.append(tick.reason)
         trace.payload_changes.append(tick.payload_changes)
-        reporter.update(tick.mass_estimate(sample.seq, config.estimator.method), wall_time=sample.stamp_s)
+        reporter.update(tick.mass_estimate(sample.seq, config.estimator.method, tare_name), wall_time=sample.stamp_s)
         events += [{"time_s": round(e.stamp, 3), "kind": e.kind, "mass_before_kg": round(e.mass_before_kg, 5),
                     "mass_after_kg": round(e.mass_after_kg, 5)} for e in reporter.take_events()]
     report = reporter.report(trace.t[-1] if trace.t else 0.0)
@@ -212,6 +216,9 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
         payload_changes_detected=trace.payload_changes[-1] if trace.payload_changes else 0,
         events=events,
         report_state=report.state,
+        tare=report.tare,
+        tare_covers_pose=report.tare_covers_pose,
+        calibration=report.calibration,
         catalog_match=report.catalog_match,
         catalog_probability=report.catalog_probability,
         during_motion_error_pct=_during_motion_error_pct(trace, config),

@@ -428,17 +428,56 @@ def test_tare_fit_reproduces_a_parameter_error_at_the_visited_poses(justina):
     profile, robot = justina
     truth = robot.with_parameter_error(0.15)
     poses = [np.array(profile.grasp_pose), np.array(profile.grasp_pose) + 0.1, np.zeros(7) + 0.3]
-    recorder = TareRecorder(robot)
+    recorder = TareRecorder(robot, profile.grasp_point())
     for q in poses:
         # Empty and still: the controller's u holds the true arm, τ_o = G_model − u.
         recorder.add(q, robot.gravity_torque(q) - truth.gravity_torque(q))
     data = recorder.fit("justina")
+    assert len(data.poses) == 3
     correction = TareCorrection(robot, TareData.model_validate_json(data.model_dump_json()))
     for q in poses:
         np.testing.assert_allclose(correction(q), robot.gravity_torque(q) - truth.gravity_torque(q), atol=1e-6)
     assert data.rms_after_nm < 1e-6 < data.rms_residual_nm
     with pytest.raises(ValueError, match="no still, empty-gripper samples"):
-        TareRecorder(robot).fit("justina")
+        TareRecorder(robot, profile.grasp_point()).fit("justina")
+
+
+def test_a_tare_applies_only_near_its_poses_unless_every_pose_left_out_is_predicted(justina):
+    from armscale.services.estimator.tare import TareCorrection, TareRecorder
+
+    profile, robot = justina
+    rng = np.random.default_rng(3)
+    grasp_pose = np.array(profile.grasp_pose)
+    far = grasp_pose + 0.3
+    truth = robot.with_parameter_error(0.15)
+
+    def tare_of(poses, residual):
+        recorder = TareRecorder(robot, profile.grasp_point())
+        for q in poses:
+            for _ in range(20):  # a few samples per pose, encoder noise on q
+                noisy = q + rng.normal(scale=0.002, size=7)
+                recorder.add(noisy, residual(noisy))
+        return recorder.fit("justina")
+
+    # A residual no parameter error explains (a steady 0.05 N·m on every joint), at two poses: it is fitted there,
+    # and applied nowhere else.
+    two = tare_of([grasp_pose, np.zeros(7) + 0.3], lambda q: np.full(7, 0.05))
+    assert len(two.poses) == 2 and not two.holds_everywhere and two.worst_left_out_kg is None
+    local = TareCorrection(robot, two, radius_rad=0.02)
+    assert local.covers(grasp_pose + 0.015) and not local.covers(grasp_pose + 0.025) and not local.covers(far)
+    np.testing.assert_allclose(local(grasp_pose), np.full(7, 0.05), atol=0.01)
+    assert not np.any(local(far))
+    # The same at eight poses: left out, a pose is mispredicted, so it still holds near its poses only.
+    poses = [grasp_pose + rng.uniform(-0.6, 0.6, size=7) for _ in range(8)]
+    steady = tare_of(poses, lambda q: np.full(7, 0.05))
+    assert len(steady.poses) == 8 and not steady.holds_everywhere and steady.worst_left_out_kg > 0.002
+    # A link-parameter error over eight poses is what the regressor models: each pose left out is predicted, and the
+    # tare holds everywhere, exact at a pose it never saw.
+    everywhere = tare_of(poses, lambda q: robot.gravity_torque(q) - truth.gravity_torque(q))
+    assert everywhere.holds_everywhere and everywhere.worst_left_out_kg < 0.002
+    correction = TareCorrection(robot, everywhere, radius_rad=0.02)
+    assert correction.covers(far)
+    np.testing.assert_allclose(correction(far), robot.gravity_torque(far) - truth.gravity_torque(far), atol=2e-3)
 
 
 def test_gravity_wrench_regressor_is_linear_in_mass_and_first_moment(justina):

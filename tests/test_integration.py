@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 import zenoh
 from stack_helpers import GRASP_POSE, free_port, plain_session, query_report, stack_config
@@ -40,11 +41,27 @@ def test_shipped_deployment_files_validate():
         assert config.robot == "justina"
 
 
+def _poisoned_tare(path: Path) -> None:
+    """What an earlier run might have left: a tare at the demo's grasp pose that subtracts 0.5 N·m from every joint."""
+    from armscale.services.estimator.tare import TareRecorder
+    from armscale.shared.profiles import load_profile, load_robot
+
+    profile = load_profile("justina")
+    recorder = TareRecorder(load_robot(profile), profile.grasp_point())
+    recorder.add(np.array(GRASP_POSE), np.full(7, 0.5))
+    recorder.fit("justina").save(path)
+
+
 def test_demo_is_accurate(tmp_path):
     plot = tmp_path / "demo.png"
-    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, live=False, plot=plot))
+    config = stack_config(free_port())
+    # The deployment names a tare file a bad earlier tare was left in: the demo weighs without it, unless asked.
+    config.estimator_service.tare_file = tmp_path / "left-over-tare.json"
+    _poisoned_tare(config.estimator_service.tare_file)
+    summary = run_demo(config, DemoOptions(mass_kg=0.25, live=False, plot=plot))
     assert summary["report_state"] == "settled"
     assert abs(summary["error_pct"]) <= 2.0
+    assert summary["tare"] == "none" and summary["tare_covers_pose"] is None and summary["calibration"] == "none"
     for key in ("true_mass_kg", "estimated_mass_kg", "stop_time_s", "settle_time_s", "overshoot_pct", "method"):
         assert key in summary
     assert plot.stat().st_size > 10_000
@@ -146,6 +163,30 @@ def test_tare_over_zenoh_is_stored_and_loaded_again(tmp_path):
         refused = client.tare(1.0)
         assert not refused.ok and refused.error is not None and "an object is held" in refused.error
         assert stored.read_text() == stored_text
+
+
+def test_a_demo_after_a_tare_taken_at_another_pose_weighs_within_2_percent(tmp_path):
+    """The issue's case: an empty tare at rest at [0.3, 0.2, 0, 0.9, 0, 0.6, 0], then a demo at its own grasp pose
+    (it read +4.3% and settled, when a tare was extrapolated to every pose)."""
+    port = free_port()
+    config = stack_config(port)
+    stored = tmp_path / "justina-tare.json"
+    config.estimator_service.tare_file = stored
+    other_pose = [0.3, 0.2, 0.0, 0.9, 0.0, 0.6, 0.0]
+    with Supervisor(config), plain_session(port) as session:
+        client = StackClient(session, "justina")
+        client.wait_for(SERVICES, timeout_s=30)
+        assert client.send_goal(other_pose).accepted
+        _wait_report(session, lambda r: r["state"] == "no_object", timeout_s=40)
+        result = client.tare(1.0)
+        assert result.ok and result.path == str(stored) and result.poses >= 1 and not result.holds_everywhere
+        report = _wait_report(session, lambda r: r["state"] == "no_object" and r["tare"] == str(stored), 20)
+        assert report["tare_covers_pose"] is True, report
+    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, live=False, tare_file=stored))
+    assert summary["report_state"] == "settled"
+    assert abs(summary["error_pct"]) <= 2.0, summary
+    # The report names the tare, and says it did not weigh with it at the grasp pose.
+    assert summary["tare"] == str(stored) and summary["tare_covers_pose"] is False
 
 
 def test_grasp_then_release_through_sim_payload():

@@ -114,3 +114,8 @@ class EstimatorConfig(BaseModel):
         default=0.03, gt=0, le=10,
         description="No estimate while the object's weight has less leverage than 1 kg at this distance, m.",
     )
+    tare_radius_rad: float = Field(
+        default=0.02, gt=0, le=3.2,
+        description="lsq/momentum: a tare applies within this of a pose it was recorded at (every joint), rad, "
+        "unless it holds everywhere (estimator/tare.py); elsewhere the report says the tare does not cover it.",
+    )

@@ -86,6 +86,7 @@ class EstimatorTick:
         com_offset_m, com_std_m: the fitted CoM in the grasp frame and its σ (3,) m, with
             ``estimate_com``; None otherwise.
         bounds: the masses the servos' friction leaves possible (``[estimator.friction]``), or None.
+        tare_covers: whether the tare in force applies at this sample's pose; None without a tare.
     """
 
     stamp_s: float
@@ -103,15 +104,18 @@ class EstimatorTick:
     com_offset_m: np.ndarray | None = None
     com_std_m: np.ndarray | None = None
     bounds: MassBounds | None = None
+    tare_covers: bool | None = None
 
-    def mass_estimate(self, seq: int, method: str) -> MassEstimate:
-        """The ``estimate/mass`` message of this tick, for the sample numbered ``seq``, by ``method``."""
+    def mass_estimate(self, seq: int, method: str, tare: str = "none", calibration: str = "none") -> MassEstimate:
+        """The ``estimate/mass`` message of this tick, for the sample numbered ``seq``, by ``method``, naming
+        the ``tare`` and ``calibration`` in force (``none``)."""
         change = self.last_change_kg
         return MassEstimate(
             stamp=self.stamp_s, seq=seq, mass_kg=self.mass_kg,
             std_kg=self.std_kg if math.isfinite(self.std_kg) else None, reason=self.reason, method=method,
             payload_changes=self.payload_changes,
             change_from_kg=None if change is None else change[0], change_to_kg=None if change is None else change[1],
+            tare=tare, tare_covers_pose=self.tare_covers if tare != "none" else None, calibration=calibration,
             **self.wire_bounds(), **self.wire_com(),
         )
 
@@ -166,6 +170,8 @@ class MassEstimator:
         self.robot = robot
         self.tare = tare
         self.tare_recorder: TareRecorder | None = None
+        self.tare_before_recording: TareCorrection | None = None
+        self._tare_covered: bool | None = None
         self.grasp = grasp
         self.config = config
         self.h = sample_period_s
@@ -250,6 +256,7 @@ class MassEstimator:
     def mass_step(self, sample: JointSample, state: ControlState) -> EstimatorTick:
         """The mass work on ``sample``, whose :meth:`state_step` gave ``state``: the SMO where it runs, q̂̇, stillness,
         the method, the friction's bounds, and the payload held (and given to the next sample's EKF)."""
+        self._follow_tare_coverage(sample.q)
         if self.smo is not None:
             self.smo.update(sample.q, sample.tau_applied, self.h)
         self.velocity = self.velocity_filter(sample.q, sample.stamp_s)
@@ -271,10 +278,12 @@ class MassEstimator:
         if (self.method.has_std or self.band is not None) and mass is not None and std > publishable:
             mass, reason = None, "uncertain" if reason != "friction_band" else reason
         # A method without a tracker holds nothing and detects no change: the tick's defaults.
-        fit = () if tracker is None else (tracker.held_kg, tracker.changes, tracker.last_change_kg, *tracker.com())
+        fit = (0.0, 0, None, None, None) if tracker is None else (
+            tracker.held_kg, tracker.changes, tracker.last_change_kg, *tracker.com())
+        covers = self._tare_covered
         return EstimatorTick(
             sample.stamp_s, state.q, state.v, *self._smo_state(), tau_o, mass, std, reason, *fit,
-            bounds=None if self.band is None else self.band.bounds,
+            bounds=None if self.band is None else self.band.bounds, tare_covers=covers,
         )
 
     def _bounded(self, estimate: Estimate, sample: JointSample) -> Estimate:
@@ -310,9 +319,10 @@ class MassEstimator:
         return Estimate(tau_o, clipped, spread, "friction_band")
 
     def start_tare(self) -> None:
-        """Record the empty arm's residual while it is still (lsq, momentum), with no tare applied."""
-        self.tare = None
-        self.tare_recorder = TareRecorder(self.robot)
+        """Record the empty arm's residual while it is still (lsq, momentum), with no tare applied (the one in force
+        is kept in ``tare_before_recording``, for the caller to put back if the new one cannot be had)."""
+        self.tare_before_recording, self.tare = self.tare, None
+        self.tare_recorder = TareRecorder(self.robot, self.grasp, self.config.tare_radius_rad)
 
     def finish_tare(self, robot_name: str) -> TareData:
         """Fit the recorded residual, apply it from now on, and return it (to store)."""
@@ -320,11 +330,26 @@ class MassEstimator:
             raise ValueError("no tare is being recorded")
         recorder, self.tare_recorder = self.tare_recorder, None
         data = recorder.fit(robot_name)
-        self.tare = TareCorrection(self.robot, data)
-        if self.method.tracker is not None:
-            # The mass so far was fitted to the untared residual.
-            self.method.tracker.rls.reset()
+        self.apply_tare(data)
         return data
+
+    def apply_tare(self, data: TareData | None) -> None:
+        """Subtract ``data`` from now on (None: no tare), near its poses (``tare_radius_rad``) or everywhere."""
+        self.tare = None if data is None else TareCorrection(self.robot, data, self.config.tare_radius_rad)
+        if self.method.tracker is not None:
+            # The mass so far was fitted to the residual as it was before.
+            self.method.tracker.rls.reset()
+
+    def _follow_tare_coverage(self, q: np.ndarray) -> None:
+        """Restart the mass fit where the tare starts or stops covering the pose q (n,) rad: samples weighed with it
+        and without it disagree by what it corrects, and a fit over both carries that into the mass for its whole
+        memory. Justina, link parameters +20%, tared at home and the goal: without the restart the first valid
+        estimate came 4 s after the stop; with it, 1 s after (−0.8% and −0.9% at 20 s)."""
+        covered = None if self.tare is None else self.tare.covers(q)
+        changed = covered != self._tare_covered and self._tare_covered is not None and covered is not None
+        if changed and self.method.tracker is not None:
+            self.method.tracker.rls.reset()
+        self._tare_covered = covered
 
     def _smo_state(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The tick's q_smo, v_smo: copies of the SMO's q̂, q̂̇ (n,), or None without one."""

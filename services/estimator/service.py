@@ -18,11 +18,11 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from armscale.services.estimator.core import ControlState, EstimatorConfig, EstimatorTick, MassEstimator
-from armscale.services.estimator.tare import TareCorrection, TareData
+from armscale.services.estimator.tare import TareData
 from armscale.shared.heartbeat import HeartbeatPublisher
 from armscale.shared.joint_sample import JointSample
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
-from armscale.shared.schemas.estimate import StateEstimate
+from armscale.shared.schemas.estimate import STATE_NAME_MAX, StateEstimate
 from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.tare import TareRequest, TareResult
 from armscale.shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag
@@ -32,15 +32,25 @@ RESET_GAP_SAMPLES = 25
 """Samples missed (100 ms at 250 Hz) after which the observers restart rather than integrate across."""
 
 
+UNSAVED_TARE = "unsaved"
+"""The report's name of a tare taken while the deployment names no file for it."""
+
+
 class EstimatorServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    tare_file: Path = Field(
-        default=Path("~/.armscale/tare/{robot}.json"),
-        description="Where the tare is stored, and loaded from at start ({robot} is replaced).",
+    tare_file: Path | None = Field(
+        default=None,
+        description="Where the tare is stored, and loaded from at start ({robot} is replaced; at most 256 "
+        "characters once expanded). None (the default): no tare is loaded, and one taken lasts as long as the process.",
     )
 
-    def tare_path(self, robot: str) -> Path:
-        return Path(str(self.tare_file).replace("{robot}", robot)).expanduser()
+    def tare_path(self, robot: str) -> Path | None:
+        if self.tare_file is None:
+            return None
+        path = Path(str(self.tare_file).replace("{robot}", robot)).expanduser()
+        if len(str(path)) > STATE_NAME_MAX:
+            raise ValueError(f"tare_file is longer than {STATE_NAME_MAX} characters: {path}")
+        return path
 
 
 class EstimatorService:
@@ -64,6 +74,7 @@ class EstimatorService:
         self._last_seq: int | None = None
         self.resets = 0
         self.tare_path = process.tare_path(profile.name)
+        self.calibration = "none"  # the calibration in force, named in every estimate (#11 fills it)
         self._tare_query: zenoh.Query | None = None
         self._tare_samples_left = 0
         self._load_tare()
@@ -111,18 +122,36 @@ class EstimatorService:
                 continue
             last_sample_at = time.monotonic()
             tick = self._step(message, state_pub)
+            tare_name = self.tare_name  # the tare this tick was weighed with, before a tare ending now replaces it
             self._advance_tare()
-            mass_pub.put(encode(tick.mass_estimate(message.seq, self.config.method)))
+            mass_pub.put(encode(tick.mass_estimate(message.seq, self.config.method, tare_name, self.calibration)))
+
+    @property
+    def tare_name(self) -> str:
+        """The tare in force, as every estimate names it: its file, ``unsaved``, or ``none``."""
+        if self.estimator.tare is None:
+            return "none"
+        return UNSAVED_TARE if self.tare_path is None else str(self.tare_path)
 
     def _load_tare(self) -> None:
-        if not self.tare_path.is_file():
+        path = self.tare_path
+        if path is None:
+            self.log.info("tare: none (the deployment names no [estimator_service] tare_file; a tare taken now "
+                          "lasts until this process ends)")
+            return
+        if not path.is_file():
+            self.log.info("tare: none stored yet in %s (armscale tare takes one)", path)
             return
         try:
-            self.estimator.tare = TareCorrection(self.robot, TareData.load(self.tare_path))
+            self.estimator.apply_tare(TareData.load(path))
         except (OSError, ValueError) as e:
-            self.log.warning("ignoring the tare in %s: %s (take a new one: armscale tare)", self.tare_path, e)
+            self.log.warning("tare: none; ignoring the one in %s: %s (take a new one: armscale tare)", path, e)
             return
-        self.log.info("tare loaded from %s", self.tare_path)
+        data = self.estimator.tare.data if self.estimator.tare is not None else None
+        assert data is not None
+        reach = "everywhere" if data.holds_everywhere else f"within {self.config.tare_radius_rad} rad of them only"
+        self.log.info("tare loaded from %s: taken %s at %d poses, applied %s", path, data.taken_utc,
+                      len(data.poses), reach)
 
     def _poll_tare(self, queryable: zenoh.Queryable) -> None:
         query = queryable.try_recv()
@@ -136,6 +165,9 @@ class EstimatorService:
             refusal = str(e)
         if self._tare_query is not None:
             refusal = "a tare is already being taken"
+        elif refusal is None and request.clear:
+            self._clear_tare(query)
+            return
         elif self.estimator.method.tracker is None:
             refusal = f"method {self.config.method} has no tare"
         elif (held := self.estimator.method.tracker.held_kg) >= self.config.change_min_kg:
@@ -151,23 +183,44 @@ class EstimatorService:
         self._tare_samples_left = round(request.duration_s * self.sample_rate_hz)
         self.log.info("taring for %.1f s: keep the gripper empty and the arm still", request.duration_s)
 
+    def _clear_tare(self, query: zenoh.Query) -> None:
+        path = self.tare_path
+        try:
+            if path is not None:
+                path.unlink(missing_ok=True)
+        except OSError as e:
+            result = TareResult(robot=self.robot_name, ok=False, error=f"cannot remove {path}: {e}", path=str(path))
+        else:
+            self.estimator.apply_tare(None)
+            self.log.info("tare cleared%s: weighing without one", "" if path is None else f", {path} removed")
+            result = TareResult(robot=self.robot_name, ok=True, cleared=True, path="" if path is None else str(path))
+        with query:
+            query.reply(self.keys.tare, encode(result))
+
     def _advance_tare(self) -> None:
         if self._tare_query is None:
             return
         self._tare_samples_left -= 1
         if self._tare_samples_left > 0:
             return
+        previous = self.estimator.tare_before_recording
         try:
             data = self.estimator.finish_tare(self.robot_name)
-            data.save(self.tare_path)
+            if self.tare_path is not None:
+                data.save(self.tare_path)
         except (ValueError, OSError) as e:
+            # Nothing changed: the tare in force before (and its file) stays.
+            self.estimator.apply_tare(None if previous is None else previous.data)
             self._reply_tare(TareResult(robot=self.robot_name, ok=False, error=str(e)))
             return
-        self.log.info("tare taken: %d samples, residual %.4f -> %.4f N·m rms, stored in %s", data.samples,
-                      data.rms_residual_nm, data.rms_after_nm, self.tare_path)
+        self.log.info("tare taken: %d samples at %d poses, residual %.4f -> %.4f N·m rms, applied %s, %s",
+                      data.samples, len(data.poses), data.rms_residual_nm, data.rms_after_nm,
+                      "everywhere" if data.holds_everywhere else "near those poses only",
+                      "not stored (no tare_file)" if self.tare_path is None else f"stored in {self.tare_path}")
         self._reply_tare(TareResult(robot=self.robot_name, ok=True, samples=data.samples,
                                     rms_residual_nm=data.rms_residual_nm, rms_after_nm=data.rms_after_nm,
-                                    path=str(self.tare_path)))
+                                    path="" if self.tare_path is None else str(self.tare_path),
+                                    poses=len(data.poses), holds_everywhere=data.holds_everywhere))
 
     def _reply_tare(self, result: TareResult) -> None:
         assert self._tare_query is not None

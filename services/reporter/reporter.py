@@ -67,6 +67,9 @@ class _Settled:
     wall_time: float
     com_offset_m: list[float] | None = None
     com_std_m: list[float] | None = None
+    tare: str = "none"
+    tare_covers_pose: bool | None = None
+    calibration: str = "none"
 
 
 class Reporter:
@@ -170,7 +173,8 @@ class Reporter:
         if not stable:
             return "estimating"
         self._settled = _Settled(estimate.mass_kg, estimate.std_kg, estimate.stamp, wall_time,
-                                 estimate.com_offset_m, estimate.com_std_m)
+                                 estimate.com_offset_m, estimate.com_std_m, estimate.tare, estimate.tare_covers_pose,
+                                 estimate.calibration)
         self._settled_stale = False
         if abs(estimate.mass_kg) <= max(self.config.no_object_kg, 3 * sigma):
             return "no_object"
@@ -186,9 +190,12 @@ class Reporter:
         state: ReportState = "invalid" if silent else self._state
         settled = self._settled
         use_settled = settled is not None and state in ("moving", "settled", "no_object", "invalid")
+        # The tare and calibration named are those the mass given was weighed with.
+        behind: _Settled | MassEstimate | None = latest
         if use_settled and settled is not None:
             mass, std = settled.mass_kg, settled.std_kg
             com, com_std = settled.com_offset_m, settled.com_std_m
+            behind = settled
         else:
             mass = latest.mass_kg if latest is not None else None
             std = latest.std_kg if latest is not None else None
@@ -215,5 +222,8 @@ class Reporter:
             com_std_m=com_std,
             low_kg=latest.low_kg if latest is not None else None,
             high_kg=latest.high_kg if latest is not None else None,
+            tare=behind.tare if behind is not None else "none",
+            tare_covers_pose=behind.tare_covers_pose if behind is not None else None,
+            calibration=behind.calibration if behind is not None else "none",
             estimate_reason=latest.reason if latest is not None else "none",
         )

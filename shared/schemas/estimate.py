@@ -8,6 +8,8 @@ from pydantic import Field, field_validator
 
 from armscale.shared.schemas.base import WireMessage, check_joint_count, joint_field
 
+STATE_NAME_MAX = 256
+"""Longest name of a tare or calibration file on the wire (``[estimator_service] tare_file`` is held to it)."""
 COM_LIMIT_M = 10.0
 """Bound of a CoM coordinate and of its σ on the wire, m: beyond it a fit says nothing about the object."""
 Coordinate = Annotated[float, Field(ge=-COM_LIMIT_M, le=COM_LIMIT_M)]
@@ -63,4 +65,17 @@ class MassEstimate(WireMessage):
     )
     com_std_m: list[Deviation] | None = Field(
         default=None, min_length=3, max_length=3, description="Standard deviation of each com_offset_m component, m."
+    )
+    tare: str = Field(
+        default="none", min_length=1, max_length=STATE_NAME_MAX,
+        description="The tare in force: the file it is stored in, `unsaved` (taken, no file named), or `none`.",
+    )
+    tare_covers_pose: bool | None = Field(
+        default=None,
+        description="Whether that tare applies at this sample's pose (near a pose it was taken at, or it holds "
+        "everywhere); false: the mass is weighed without it here. Null without a tare.",
+    )
+    calibration: str = Field(
+        default="none", min_length=1, max_length=STATE_NAME_MAX,
+        description="The calibration in force: the file it was loaded from, or `none`.",
     )

@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from armscale.shared.schemas.base import WireMessage
-from armscale.shared.schemas.estimate import Coordinate, Deviation
+from armscale.shared.schemas.estimate import STATE_NAME_MAX, Coordinate, Deviation
 
 ReportState = Literal["settled", "estimating", "moving", "no_object", "uncertain", "invalid"]
 
@@ -54,6 +54,19 @@ class MassReport(WireMessage):
     )
     high_kg: float | None = Field(
         default=None, ge=0, le=100, description="The heaviest, kg; null without a friction model or while unbounded."
+    )
+    tare: str = Field(
+        default="none", min_length=1, max_length=STATE_NAME_MAX,
+        description="The tare in force behind mass_kg: its file, `unsaved` (taken, no file named), or `none`.",
+    )
+    tare_covers_pose: bool | None = Field(
+        default=None,
+        description="Whether that tare applied at the pose mass_kg was weighed at; false: the tare does not cover "
+        "this pose, and the mass was weighed without it. Null without a tare.",
+    )
+    calibration: str = Field(
+        default="none", min_length=1, max_length=STATE_NAME_MAX,
+        description="The calibration in force behind mass_kg: its file, or `none`.",
     )
     estimate_reason: str = Field(max_length=32, description="reason of the newest estimate/mass behind it.")
     catalog_match: str | None = Field(

@@ -12,6 +12,7 @@ class TareRequest(WireMessage):
 
     KEY = "tare"
     duration_s: float = Field(default=2.0, gt=0, le=60, description="Recording time of still samples, s.")
+    clear: bool = Field(default=False, description="Drop the tare in force and its file instead of taking one.")
 
 
 class TareResult(WireMessage):
@@ -24,4 +25,13 @@ class TareResult(WireMessage):
     samples: int = Field(default=0, ge=0, description="Still samples fitted.")
     rms_residual_nm: float = Field(default=0.0, ge=0, description="RMS empty-arm residual before the tare, N·m.")
     rms_after_nm: float = Field(default=0.0, ge=0, description="RMS left after it, N·m.")
-    path: str = Field(default="", max_length=4096, description="File the tare is stored in.")
+    path: str = Field(
+        default="", max_length=4096,
+        description="File the tare is stored in (or was removed from, when cleared); empty when the deployment "
+        "names none ([estimator_service] tare_file): the tare then lasts as long as the estimator process.",
+    )
+    cleared: bool = Field(default=False, description="The request cleared the tare: none is in force now.")
+    poses: int = Field(default=0, ge=0, description="Rest poses the tare was recorded at.")
+    holds_everywhere: bool = Field(
+        default=False, description="Whether it applies at every pose; false: only near the poses it was recorded at."
+    )
