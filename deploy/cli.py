@@ -258,7 +258,9 @@ def _up(args: argparse.Namespace) -> int:
         config, _, _ = load_deployment(args.config)
     except ConfigError as e:
         raise UsageError(str(e)) from e
-    configure_logging("supervisor")
+    from armscale.shared.realtime import apply_realtime
+
+    apply_realtime(config.realtime.get("supervisor"), configure_logging("supervisor"))
     try:
         return Supervisor(config, config_path=args.config).run_until_signal()
     except ZenohUnavailableError as e:

@@ -22,10 +22,12 @@ from armscale.services.estimator.service import EstimatorServiceConfig
 from armscale.services.reporter.reporter import ReporterConfig
 from armscale.shared.heartbeat import HeartbeatConfig
 from armscale.shared.profiles import DEFAULT_ROBOT
+from armscale.shared.realtime import RealtimeConfig
 from armscale.shared.zenoh_security import RouterSecurity
 from armscale.shared.zenoh_session import DEFAULT_ENDPOINT, ZenohSettings
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+Process = Literal["supervisor", "gateway", "estimator", "controller", "reporter"]
 
 
 class SupervisorConfig(BaseModel):
@@ -81,6 +83,11 @@ class DeploymentConfig(BaseModel):
     reporter: ReporterConfig = Field(default_factory=ReporterConfig, description="Reporter service.")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig, description="armscale up.")
     heartbeat: HeartbeatConfig = Field(default_factory=HeartbeatConfig, description="Every service's heartbeat.")
+    realtime: dict[Process, RealtimeConfig] = Field(
+        default_factory=dict,
+        description="Real-time priority and CPU affinity per process ([realtime.gateway] priority = 80, cpus = [1]), "
+        "used where the system permits, with one warning where not; a process not named runs as any other.",
+    )
 
     @model_validator(mode="after")
     def _service_credentials(self) -> DeploymentConfig:

@@ -28,6 +28,7 @@ from armscale.services.reporter.service import ReporterService
 from armscale.shared.heartbeat import LocalBeats
 from armscale.shared.keys import Keys
 from armscale.shared.profiles import ProfileError, RobotProfile, load_profile, load_robot
+from armscale.shared.realtime import apply_realtime
 from armscale.shared.robot_model import RobotModel, RobotModelError
 from armscale.shared.service import EXIT_CONFIG, Service, ServiceContext, StopFlag, configure_logging, end_process
 from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
@@ -100,6 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("%s", e)
         return EXIT_CONFIG
     with session:
+        apply_realtime(config.realtime.get(args.service), log)
         context = ServiceContext(session, Keys(config.robot), profile, robot, config.heartbeat,
                                  config.gateway.plant.sample_rate_hz, log, local_beats=_supervisor_pipe(),
                                  watch_router=config.zenoh.mode == "client", loop_qos=config.zenoh.loop)

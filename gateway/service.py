@@ -69,6 +69,7 @@ class GatewayService:
         self._next_tick = 0.0
         self._retry_at = 0.0
         self._logged_state = self.safety.state
+        self.late_commands = 0
 
     def run(self, stop: StopFlag) -> int:
         try:
@@ -180,6 +181,9 @@ class GatewayService:
                 self.rejects.reject(key, e)
                 continue
             refusal = self.safety.offer(command, self._judged_at)
+            if refusal is None and command.answers_seq != answering:
+                # Valid, but after the wait for it ended: it is applied an interval later than it was meant for.
+                self.late_commands += 1
             if refusal is not None and self.safety.rejected[refusal] == 1:
                 level = logging.INFO if refusal == "start_guard" else logging.WARNING
                 self.log.log(level, "torque_command refused (%s); further ones are counted only", refusal)
@@ -207,6 +211,6 @@ class GatewayService:
         except HardwareError as e:
             level, done = logging.ERROR, f"arm NOT made safe: {e}"
             heartbeat.beat("error", done)
-        self.log.log(level, "stopping: %s; %d commands applied, %d undecodable, %d dropped, arm %s, safety %s",
-                     done, self.safety.applied_commands, self.rejects.total, self.commands.overflows,
-                     self.hardware.counts(), self.safety.counts())
+        self.log.log(level, "stopping: %s; %d commands applied, %d late, %d undecodable, %d dropped, arm %s, safety %s",
+                     done, self.safety.applied_commands, self.late_commands, self.rejects.total,
+                     self.commands.overflows, self.hardware.counts(), self.safety.counts())

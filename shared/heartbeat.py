@@ -50,6 +50,10 @@ class HeartbeatConfig(BaseModel):
     )
 
 
+SUPERVISOR = "supervisor"
+"""The service name a supervisor beats as, on ``heartbeat/supervisor/<host>``."""
+
+
 class HeartbeatPublisher:
     """Beats on ``armscale/<robot>/heartbeat/<service>`` at most once per ``period_s``.
 
@@ -69,9 +73,11 @@ class HeartbeatPublisher:
         self._session = session
         self._local = local
         self._watch_router = watch_router
-        self._publisher = session.declare_publisher(keys.heartbeat(service))
-        self._pid = os.getpid()
         self._host = socket.gethostname()[:64]
+        # One supervisor per computer, so theirs is a key per host: two supervisors of one robot never share one.
+        key = keys.supervisor_heartbeat(self._host) if service == SUPERVISOR else keys.heartbeat(service)
+        self._publisher = session.declare_publisher(key)
+        self._pid = os.getpid()
         self._seq = 0
         self._iterations = 0
         self._last_beat: float | None = None

@@ -65,6 +65,12 @@ class Keys:
         """Liveliness token of one service."""
         return self.key(f"alive/{service}")
 
+    def supervisor_heartbeat(self, host: str) -> str:
+        """Heartbeat of the supervisor on ``host`` (one per computer); ``supervisor_heartbeat("*")`` is every one's.
+        Characters a key may not hold (anything but ``A-Z a-z 0-9 _ - .``) become ``_``."""
+        segment = host if host == "*" else (re.sub(r"[^A-Za-z0-9_.-]", "_", host)[:64] or "unknown")
+        return self.key(f"heartbeat/supervisor/{segment}")
+
     def heartbeat(self, service: str) -> str:
         """Heartbeat of one service; ``heartbeat("*")`` is every service's."""
         if service != "*" and not _SEGMENT.match(service):

@@ -148,7 +148,7 @@ def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str,
             *serves(keys.mass), *publishes(keys.event), *service_grants(keys, "reporter"),
         ],
         # The supervisor hears its own children down local pipes, never through the router: it only beats.
-        "supervisor": [*publishes(keys.heartbeat("supervisor")), *watches_liveliness(keys.alive("*"))],
+        "supervisor": [*publishes(keys.supervisor_heartbeat("*")), *watches_liveliness(keys.alive("*"))],
     }
     # A goal is a query (answered accepted or rejected) or, for older clients, a put (answered nothing).
     for name in subsystems:
@@ -158,6 +158,7 @@ def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str,
             *queries(keys.mass), *queries(keys.goal), *publishes(keys.goal), *queries(keys.tare),
             *publishes(keys.sim_payload),
             *subscribes(keys.mass), *subscribes(keys.event), *subscribes(keys.heartbeat("*")),
+            *subscribes(keys.supervisor_heartbeat("*")),
             *watches_liveliness(keys.alive("*")),
         ]
     return table
@@ -196,13 +197,14 @@ def size_caps(keys: Keys) -> dict[str, int]:
         keys.joint_state: 1024,             # 7 joints, 120-character safe_reason: 322 B
         keys.torque_command: 512,           # 116 B
         keys.estimate_state: 512,           # 186 B
-        keys.estimate_mass: 1024,           # 280 B with the CoM and its σ
-        keys.mass: 2048,                    # put and reply: 473 B
+        keys.estimate_mass: 2048,           # 838 B with the CoM, its σ, 256-character tare and calibration
+        keys.mass: 4096,                    # put and reply: 1031 B
         keys.event: 512,                    # 150 B
         keys.goal: 512,                     # put and query: 70 B; reply, 160-character reason: 185 B
         keys.sim_payload: 256,              # 60 B
         keys.tare: 16384,                   # the reply, with a 4096-character path: 4.8 KiB
         keys.heartbeat("*"): 1024,          # 200-character detail: 335 B
+        keys.supervisor_heartbeat("*"): 1024,  # the same, on heartbeat/supervisor/<host>
         # Every other key: nothing larger than the codec would ever accept crosses the router.
         "**": MAX_MESSAGE_BYTES,
     }

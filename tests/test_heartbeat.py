@@ -150,6 +150,10 @@ def test_heartbeat_schema_is_strict() -> None:
     with pytest.raises(ValueError, match="key segment"):
         KEYS.heartbeat("a/b")
     assert KEYS.heartbeat("*") == "armscale/justina/heartbeat/*"
+    # A supervisor per computer: its host is in the key, made safe for one (no '/', '*', '$', '?', '#').
+    assert KEYS.supervisor_heartbeat("arm-pc.local") == "armscale/justina/heartbeat/supervisor/arm-pc.local"
+    assert KEYS.supervisor_heartbeat("a/b*c") == "armscale/justina/heartbeat/supervisor/a_b_c"
+    assert KEYS.supervisor_heartbeat("") == "armscale/justina/heartbeat/supervisor/unknown"
 
 
 @dataclass

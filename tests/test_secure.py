@@ -217,7 +217,7 @@ PUT_ALLOWED: dict[str, set[str]] = {
     "sim/payload": {"operator"},
     "heartbeat/estimator": {"estimator"},  # each service beats on its own key only
     "heartbeat/gateway": {"gateway"},
-    "heartbeat/supervisor": {"supervisor"},
+    "heartbeat/supervisor/arm-pc": {"supervisor"},  # heartbeat/supervisor/<host>
     # Super-set key expressions: denied to everyone, whatever they may put on one key below them.
     "*": set(),
     "**": set(),
@@ -228,6 +228,7 @@ SUBSCRIBERS: dict[str, str] = {
     "joint_state": "estimator", "torque_command": "gateway", "estimate/state": "controller",
     "estimate/mass": "reporter", "mass": "operator", "event": "operator", "goal": "controller",
     "sim/payload": "gateway", "heartbeat/estimator": "reporter", "heartbeat/*": "operator",
+    "heartbeat/supervisor/*": "operator",
 }
 #: Eavesdropping: who receives what the legitimate publisher puts on these keys. A subscription to a
 #: super-set key expression is denied as a whole, even to an identity that may subscribe the key itself.
@@ -419,23 +420,28 @@ def _largest_legitimate_messages(joints: int) -> dict[str, list[WireMessage]]:
         KEYS.estimate_state: [StateEstimate(stamp=1e9, seq=big, q=values, dq=values, payload_mass_kg=99.5)],
         KEYS.estimate_mass: [MassEstimate(stamp=1e9, seq=big, mass_kg=99.5, std_kg=99.5, reason="x" * 32,
                                           method="x" * 16, payload_changes=big, change_from_kg=99.5,
-                                          change_to_kg=99.5, com_offset_m=[-0.5] * 3, com_std_m=[0.5] * 3)],
+                                          change_to_kg=99.5, com_offset_m=[-0.5] * 3, com_std_m=[0.5] * 3,
+                                          tare="x" * 256, tare_covers_pose=False, calibration="x" * 256)],
         KEYS.mass: [MassReport(robot="x" * 64, stamp=1e9, state="estimating", mass_kg=99.5, std_kg=99.5,
                                from_settled=True, settled_stamp=1e9, last_settled_kg=99.5, settled_age_s=1e8,
                                stale=True, estimate_reason="x" * 32, catalog_match="x" * 64,
-                               catalog_probability=0.5, com_offset_m=[-0.5] * 3, com_std_m=[0.5] * 3)],
+                               catalog_probability=0.5, com_offset_m=[-0.5] * 3, com_std_m=[0.5] * 3,
+                               tare="x" * 256, tare_covers_pose=False, calibration="x" * 256)],
         KEYS.event: [PayloadEvent(robot="x" * 64, stamp=1e9, kind="change", mass_before_kg=99.5,
                                   mass_after_kg=99.5)],
         KEYS.goal: [Goal(q=values)],
         KEYS.sim_payload: [SimPayload(mass_kg=99.5, com_offset=[1.5, 1.5, 1.5])],
         KEYS.tare: [  # the query's payload and the reply
-            TareRequest(duration_s=59.5),
+            TareRequest(duration_s=59.5, clear=False),
             TareResult(robot="x" * 64, ok=False, error="x" * 512, samples=big, rms_residual_nm=1.5,
-                       rms_after_nm=1.5, path="x" * 4096),
+                       rms_after_nm=1.5, path="x" * 4096, cleared=False, poses=big, holds_everywhere=False),
         ],
         KEYS.heartbeat("*"): [Heartbeat(service="x" * 32, pid=2**31 - 1, seq=big, period_s=59.5,
                                         loop_rate_hz=1e6, health="safe_state", detail="x" * 200,
                                         host="x" * 64)],
+        KEYS.supervisor_heartbeat("*"): [Heartbeat(service="supervisor", pid=2**31 - 1, seq=big, period_s=59.5,
+                                                   loop_rate_hz=1e6, health="degraded", detail="x" * 200,
+                                                   host="x" * 64)],
     }
 
 

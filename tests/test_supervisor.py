@@ -305,7 +305,7 @@ def test_a_restart_storm_is_rate_limited_and_reported(fakes: Fakes, caplog: pyte
         conf.insert_json5("scouting/multicast/enabled", "false")
         with zenoh.open(conf) as session:
             subscriber = session.declare_subscriber(
-                "armscale/justina/heartbeat/supervisor", lambda s: beats.append(msgpack.unpackb(s.payload.to_bytes()))
+                "armscale/justina/heartbeat/supervisor/*", lambda s: beats.append(msgpack.unpackb(s.payload.to_bytes()))
             )
             assert wait_for(lambda: "controller" in sup.in_storm, 10.0)
             counted = sup.restart_counts["controller"]

@@ -1,0 +1,60 @@
+"""Real-time priority and CPU affinity for a process of the stack, where the system permits them.
+
+On a busy machine the loop gateway → estimator → controller → gateway must still close within the 50 ms
+watchdog: a process the kernel leaves waiting behind CPU-bound work is late with every message. Linux gives a
+SCHED_FIFO process the CPU whenever it is runnable, ahead of every normal process, and CPU affinity keeps it on
+the cores it is given (``bench/busy_machine.py`` measures both). Both need privilege (CAP_SYS_NICE, or an
+RLIMIT_RTPRIO at least the priority); without it the process runs on as it would have, with one warning.
+
+Threads started afterwards inherit both: apply them first thing, before the Zenoh session starts its own.
+Processes started afterwards inherit the affinity, not the priority (SCHED_RESET_ON_FORK).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class RealtimeConfig(BaseModel):
+    """``[realtime.<process>]``: how the kernel should schedule one process of the stack."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    priority: int | None = Field(
+        default=None, ge=1, le=98,
+        description="SCHED_FIFO priority (1-98; 99 is left to the kernel's own watchdogs); none: the normal scheduler.",
+    )
+    cpus: list[int] | None = Field(
+        default=None, min_length=1, max_length=1024,
+        description="CPUs the process may run on (numbers as in /proc/cpuinfo); none: any.",
+    )
+
+
+def apply_realtime(config: RealtimeConfig | None, log: logging.Logger) -> list[str]:
+    """Give this process the priority and affinity ``config`` asks for; what could not be had is logged once, as one
+    warning, and returned (empty when everything asked for is in force)."""
+    if config is None:
+        return []
+    missing: list[str] = []
+    applied: list[str] = []
+    if config.cpus is not None:
+        try:
+            os.sched_setaffinity(0, config.cpus)
+            applied.append(f"CPUs {sorted(os.sched_getaffinity(0))}")
+        except OSError as e:  # EINVAL: no such CPU here, or none of them allowed to this process
+            missing.append(f"CPU affinity {config.cpus} ({e.strerror or e})")
+    if config.priority is not None:
+        try:
+            # Reset on fork: a process this one starts (the supervisor's services) gets its own, or none.
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(config.priority))
+            applied.append(f"SCHED_FIFO priority {config.priority}")
+        except OSError as e:  # EPERM: no CAP_SYS_NICE and RLIMIT_RTPRIO too low
+            missing.append(f"real-time priority {config.priority} ({e.strerror or e})")
+    if applied:
+        log.info("scheduling: %s", ", ".join(applied))
+    if missing:
+        log.warning("not permitted here, running without: %s; grant CAP_SYS_NICE or raise RLIMIT_RTPRIO "
+                    "(docs/safety.md, real time)", "; ".join(missing))
+    return missing
