@@ -88,7 +88,7 @@ def one_run(mode: str, duration_s: float, burners: int, every_s: float) -> dict[
             client = StackClient(session, "justina")
             client.wait_for(SERVICES, timeout_s=30)
             client.send_goal(GRASP_POSE)
-            client.put_payload(0.3)
+            client.send_payload(0.3)
             time.sleep(3.0)  # on its way and holding the load before the load comes
             subscriber = session.declare_subscriber("armscale/justina/joint_state", counter)
             hogs = [subprocess.Popen([sys.executable, "-c", BURNER.format(seconds=duration_s + 2)])

@@ -138,8 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     _client_options(goal)
     payload = commands.add_parser(
         "payload", help="sim only: attach (grasp) or, with 0, release an object",
-        description="Put sim/payload to the sim gateway of the running stack, once it subscribes (exit 2 if none "
-        "does within --timeout).",
+        description="Query sim/payload: the sim gateway of the running stack attaches the object and says so, or "
+        "rejects it and says why (exit 1). Asked again until it answers (exit 2 if it does not within --timeout).",
     )
     payload.add_argument("mass", type=float, metavar="KG", help="object mass, kg (0 releases)")
     payload.add_argument("--com-offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -390,9 +390,12 @@ def _client_command(args: argparse.Namespace) -> int:
             elif args.command == "tare":
                 return tare_command.run(client, args)
             elif args.command == "payload":
-                client.put_payload(args.mass, args.com_offset, args.timeout)
-                what = f"attach {args.mass} kg" if args.mass > 0 else "release the object"
-                sys.stdout.write(f"sim/payload sent to the sim gateway: {what}\n")
+                answer = client.send_payload(args.mass, args.com_offset, args.timeout)
+                if not answer.accepted:
+                    sys.stdout.write(f"payload rejected: {answer.reason}\n")
+                    return EXIT_REJECTED
+                done = f"holds {answer.mass_kg} kg" if answer.mass_kg else "holds nothing (released)"
+                sys.stdout.write(f"payload accepted: the simulated arm now {done}\n")
             else:
                 reports = session.declare_subscriber(client.keys.mass)
                 try:

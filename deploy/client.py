@@ -8,14 +8,18 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable
+from typing import TypeVar
 
 import zenoh
 
 from armscale.shared.keys import Keys
+from armscale.shared.schemas.base import WireMessage
 from armscale.shared.schemas.codec import DecodeError, decode, encode
 from armscale.shared.schemas.report import MassReport
-from armscale.shared.schemas.requests import Goal, GoalResult, SimPayload
+from armscale.shared.schemas.requests import Goal, GoalResult, SimPayload, SimPayloadResult
 from armscale.shared.schemas.tare import TareRequest, TareResult
+
+Answer = TypeVar("Answer", bound=WireMessage)
 
 SERVICES = ("gateway", "estimator", "controller", "reporter")
 RETRY_S = 0.2
@@ -78,20 +82,29 @@ class StackClient:
         the supervisor restarts it) is carried out once it is. A reply lost after the controller took
         the goal makes it take the same goal twice, which re-plans to where the arm is already headed.
         """
-        payload = encode(Goal(q=q))
+        return self._ask(self.keys.goal, encode(Goal(q=q)), GoalResult, timeout_s, "the controller")
+
+    def send_payload(self, mass_kg: float, com_offset: list[float] | None = None,
+                     timeout_s: float = 5.0) -> SimPayloadResult:
+        """Query ``sim/payload`` until the sim gateway answers: the object attached (0: released), or why not.
+        Sent twice (a lost reply), it attaches the same object again, which changes nothing."""
+        message = encode(SimPayload(mass_kg=mass_kg, com_offset=com_offset))
+        return self._ask(self.keys.sim_payload, message, SimPayloadResult, timeout_s, "the sim gateway")
+
+    def _ask(self, key: str, payload: bytes, schema: type[Answer], timeout_s: float, who: str) -> Answer:
+        """Query ``key`` every RETRY_S until ``who`` answers with a ``schema``, or ``timeout_s`` runs out."""
         deadline = time.monotonic() + timeout_s
         while True:
             remaining = deadline - time.monotonic()
-            for reply in self.session.get(self.keys.goal, payload=payload, timeout=max(min(remaining, 2.0), 0.1),
+            for reply in self.session.get(key, payload=payload, timeout=max(min(remaining, 2.0), 0.1),
                                           congestion_control=zenoh.CongestionControl.BLOCK):
                 if reply.ok is not None:
                     try:
-                        return decode(bytes(reply.ok.payload.to_bytes()), GoalResult)
+                        return decode(bytes(reply.ok.payload.to_bytes()), schema)
                     except DecodeError as e:
-                        raise StackUnavailableError(f"the controller answered with an invalid result: {e}") from e
+                        raise StackUnavailableError(f"{who} answered with an invalid result: {e}") from e
             if time.monotonic() >= deadline:
-                raise StackUnavailableError(f"no answer on {self.keys.goal} within {timeout_s:.0f} s "
-                                            "(is the controller up?)")
+                raise StackUnavailableError(f"no answer on {key} within {timeout_s:.0f} s (is {who} up?)")
             time.sleep(RETRY_S)
 
     # Requests are put with congestion control BLOCK: Zenoh's default for a put drops it when the session's
@@ -99,16 +112,3 @@ class StackClient:
     def put_goal(self, q: list[float]) -> None:
         """A goal without an answer, for clients of the plain put (lost if the controller is not up)."""
         self.session.put(self.keys.goal, encode(Goal(q=q)), congestion_control=zenoh.CongestionControl.BLOCK)
-
-    def put_payload(self, mass_kg: float, com_offset: list[float] | None = None, timeout_s: float = 5.0) -> None:
-        """Put ``sim/payload`` once a sim gateway subscribes to it (it answers nothing, so that is all we can know)."""
-        message = encode(SimPayload(mass_kg=mass_kg, com_offset=com_offset))
-        with self.session.declare_publisher(self.keys.sim_payload,
-                                            congestion_control=zenoh.CongestionControl.BLOCK) as publisher:
-            deadline = time.monotonic() + timeout_s
-            while not publisher.matching_status.matching:
-                if time.monotonic() >= deadline:
-                    raise StackUnavailableError(f"nothing subscribes to {self.keys.sim_payload} within "
-                                                f"{timeout_s:.0f} s (is the stack up, with the sim gateway?)")
-                time.sleep(RETRY_S)
-            publisher.put(message)

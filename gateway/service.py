@@ -34,7 +34,7 @@ from armscale.shared.heartbeat import HeartbeatPublisher
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.joint_state import JointState
-from armscale.shared.schemas.requests import SimPayload
+from armscale.shared.schemas.requests import SimPayload, SimPayloadResult
 from armscale.shared.service import EXIT_CONFIG, EXIT_OK, Inbox, ServiceContext, StopFlag
 
 SERVICE = "gateway"
@@ -70,6 +70,7 @@ class GatewayService:
         self._retry_at = 0.0
         self._logged_state = self.safety.state
         self.late_commands = 0
+        self._payload_queries: zenoh.Queryable | None = None
 
     def run(self, stop: StopFlag) -> int:
         try:
@@ -87,6 +88,9 @@ class GatewayService:
             # Grasp/release requests get a queue of their own, so that no flood of commands can push one out.
             requests = None if self.grasp is None else stack.enter_context(
                 session.declare_subscriber(keys.sim_payload, zenoh.handlers.RingChannel(16)))
+            # The same request as a query, answered: a ring, not a FIFO (a full FifoChannel blocks Zenoh's thread).
+            self._payload_queries = None if self.grasp is None else stack.enter_context(
+                session.declare_queryable(keys.sim_payload, zenoh.handlers.RingChannel(16)))
             stack.enter_context(session.liveliness().declare_token(keys.alive(SERVICE)))
             heartbeat = stack.enter_context(self.context.heartbeat_publisher(SERVICE))
             stack.callback(self._stop, heartbeat)  # first on the way out: the arm is made safe, then undeclared
@@ -194,14 +198,24 @@ class GatewayService:
         assert self.grasp is not None
         key = self.context.keys.sim_payload
         while (sample := requests.try_recv()) is not None:
-            try:
-                request = decode(bytes(sample.payload.to_bytes()), SimPayload)
-            except DecodeError as e:
-                self.rejects.reject(key, e)
-                continue
-            payload = self.context.profile.payload(request.mass_kg, request.com_offset)
-            self.grasp.set_payload(payload)
-            self.log.info("payload now %.3f kg at %s", payload.mass_kg, payload.com_offset)
+            self._attach(bytes(sample.payload.to_bytes()))
+        while self._payload_queries is not None and (query := self._payload_queries.try_recv()) is not None:
+            result = self._attach(b"" if query.payload is None else bytes(query.payload.to_bytes()))
+            with query:  # the one reply: leaving the block finalises the query
+                query.reply(key, encode(result))
+
+    def _attach(self, raw: bytes) -> SimPayloadResult:
+        """Apply one grasp/release request to the simulated arm; what was done, or why not."""
+        assert self.grasp is not None
+        try:
+            request = decode(raw, SimPayload)
+        except DecodeError as e:
+            self.rejects.reject(self.context.keys.sim_payload, e)
+            return SimPayloadResult(accepted=False, reason=str(e)[:160])
+        payload = self.context.profile.payload(request.mass_kg, request.com_offset)
+        self.grasp.set_payload(payload)
+        self.log.info("payload now %.3f kg at %s", payload.mass_kg, payload.com_offset)
+        return SimPayloadResult(accepted=True, mass_kg=payload.mass_kg)
 
     def _stop(self, heartbeat: HeartbeatPublisher) -> None:
         """Make the arm safe, and say what really happened: in the stop line, and in the heartbeat if it failed."""

@@ -132,7 +132,7 @@ def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str,
     table = {
         "gateway": [
             *publishes(keys.joint_state), *subscribes(keys.torque_command), *subscribes(keys.sim_payload),
-            *service_grants(keys, "gateway"),
+            *serves(keys.sim_payload), *service_grants(keys, "gateway"),
         ],
         "estimator": [
             *subscribes(keys.joint_state), *publishes(keys.estimate_state), *publishes(keys.estimate_mass),
@@ -156,7 +156,7 @@ def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str,
     for name in operators:
         table[name] = [
             *queries(keys.mass), *queries(keys.goal), *publishes(keys.goal), *queries(keys.tare),
-            *publishes(keys.sim_payload),
+            *publishes(keys.sim_payload), *queries(keys.sim_payload),
             *subscribes(keys.mass), *subscribes(keys.event), *subscribes(keys.heartbeat("*")),
             *subscribes(keys.supervisor_heartbeat("*")),
             *watches_liveliness(keys.alive("*")),
@@ -201,7 +201,7 @@ def size_caps(keys: Keys) -> dict[str, int]:
         keys.mass: 4096,                    # put and reply: 1031 B
         keys.event: 512,                    # 150 B
         keys.goal: 512,                     # put and query: 70 B; reply, 160-character reason: 185 B
-        keys.sim_payload: 256,              # 60 B
+        keys.sim_payload: 512,              # put and query: 60 B; reply, 160-character reason: 188 B
         keys.tare: 16384,                   # the reply, with a 4096-character path: 4.8 KiB
         keys.heartbeat("*"): 1024,          # 200-character detail: 335 B
         keys.supervisor_heartbeat("*"): 1024,  # the same, on heartbeat/supervisor/<host>

@@ -30,7 +30,7 @@ from armscale.shared.schemas.event import PayloadEvent
 from armscale.shared.schemas.heartbeat import Heartbeat
 from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.report import MassReport
-from armscale.shared.schemas.requests import Goal, GoalResult, SimPayload
+from armscale.shared.schemas.requests import Goal, GoalResult, SimPayload, SimPayloadResult
 from armscale.shared.schemas.tare import TareRequest, TareResult
 
 N_JOINTS = len(load_profile("justina").grasp_pose)
@@ -81,7 +81,9 @@ TARGETS: tuple[Target, ...] = (
 UNDECODED_QUERYABLES = ("mass",)
 """Queryables that answer whatever the query's payload is (the reporter's ``mass``)."""
 
-CLIENT_SCHEMAS: tuple[type[WireMessage], ...] = (MassReport, PayloadEvent, TareResult, GoalResult)
+CLIENT_SCHEMAS: tuple[type[WireMessage], ...] = (
+    MassReport, PayloadEvent, TareResult, GoalResult, SimPayloadResult,
+)
 """Decoded by clients (deploy/client.py, ``armscale watch``) and the supervisor, not by a service."""
 
 ALL_SCHEMAS: tuple[type[WireMessage], ...] = (*dict.fromkeys(t.schema for t in TARGETS), *CLIENT_SCHEMAS)
@@ -101,10 +103,11 @@ def template(schema: type[WireMessage], n: int = N_JOINTS) -> dict[str, Any]:
         MassEstimate: lambda: MassEstimate(stamp=1.5, seq=3, mass_kg=0.25, std_kg=0.01, reason="still",
                                            method="lsq", payload_changes=1, change_from_kg=0.0, change_to_kg=0.25,
                                            low_kg=0.2, high_kg=0.3, com_offset_m=[0.0, 0.0, 0.05],
-                                           com_std_m=[0.01, 0.01, 0.01]),
+                                           com_std_m=[0.01, 0.01, 0.01], tare="/var/lib/armscale/tare.json",
+                                           tare_covers_pose=True, calibration="none"),
         Goal: lambda: Goal(q=_joints(n)),
         SimPayload: lambda: SimPayload(mass_kg=0.25, com_offset=[0.0, 0.0, 0.05]),
-        TareRequest: lambda: TareRequest(duration_s=1.0),
+        TareRequest: lambda: TareRequest(duration_s=1.0, clear=False),
         Heartbeat: lambda: Heartbeat(service="estimator", pid=4242, seq=5, period_s=0.1, loop_rate_hz=250.0,
                                      health="degraded", detail="tare missing"),
         MassReport: lambda: MassReport(robot="justina", stamp=1.5, state="settled", mass_kg=0.25, std_kg=0.01,
@@ -112,12 +115,15 @@ def template(schema: type[WireMessage], n: int = N_JOINTS) -> dict[str, Any]:
                                        settled_age_s=0.5, stale=False, estimate_reason="still",
                                        catalog_match="full can", catalog_probability=0.9,
                                        com_offset_m=[0.0, 0.0, 0.05], com_std_m=[0.01, 0.01, 0.01],
-                                       low_kg=0.2, high_kg=0.3),
+                                       low_kg=0.2, high_kg=0.3, tare="/var/lib/armscale/tare.json",
+                                       tare_covers_pose=False, calibration="none"),
         PayloadEvent: lambda: PayloadEvent(robot="justina", stamp=1.5, kind="grasp", mass_before_kg=0.0,
                                            mass_after_kg=0.25),
         TareResult: lambda: TareResult(robot="justina", ok=False, error="still moving", samples=10,
-                                       rms_residual_nm=0.1, rms_after_nm=0.01, path="/tmp/tare.json"),
+                                       rms_residual_nm=0.1, rms_after_nm=0.01, path="/tmp/tare.json", cleared=False,
+                                       poses=1, holds_everywhere=False),
         GoalResult: lambda: GoalResult(accepted=True, reason="", duration_s=2.5),
+        SimPayloadResult: lambda: SimPayloadResult(accepted=True, reason="", mass_kg=0.25),
     }
     return builders[schema]().model_dump(mode="python")
 

@@ -26,7 +26,7 @@ from armscale.deploy.client import SERVICES, StackClient
 from armscale.deploy.supervisor import Supervisor
 from armscale.services.controller.memory import GoalMemory
 from armscale.shared.schemas.codec import decode
-from armscale.shared.schemas.requests import Goal, GoalResult
+from armscale.shared.schemas.requests import Goal, GoalResult, SimPayloadResult
 from armscale.shared.zenoh_session import open_session
 
 ARMSCALE = Path(sys.executable).parent / "armscale"
@@ -128,11 +128,17 @@ def test_armscale_goal_prints_the_rejection_and_exits_1_or_prints_accepted(stack
     _wait(lambda: stack.at(GRASP_POSE), MOVE_S, "at the accepted goal, the rejected ones ignored")
 
 
-def test_armscale_payload_says_what_it_sent(stack: Stack) -> None:
+def test_armscale_payload_prints_the_sim_gateways_answer_and_a_bad_request_is_rejected(stack: Stack) -> None:
     stack.client.wait_for(SERVICES, timeout_s=STARTUP_S)
     sent = _cli("payload", "0.25", port=stack.port)
     assert sent.returncode == 0, sent
-    assert sent.stdout == "sim/payload sent to the sim gateway: attach 0.25 kg\n"
+    assert sent.stdout == "payload accepted: the simulated arm now holds 0.25 kg\n"
+    released = _cli("payload", "0", port=stack.port)
+    assert released.returncode == 0 and released.stdout == "payload accepted: the simulated arm now holds nothing " \
+        "(released)\n", released
+    replies = stack.session.get("armscale/justina/sim/payload", payload=msgpack.packb({"mass_kg": -1.0}), timeout=10)
+    (result,) = [decode(bytes(r.ok.payload.to_bytes()), SimPayloadResult) for r in replies if r.ok is not None]
+    assert not result.accepted and "mass_kg" in result.reason and result.mass_kg is None
 
 
 @pytest.mark.usefixtures("repo_with_secrets")

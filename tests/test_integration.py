@@ -160,9 +160,20 @@ def test_tare_over_zenoh_is_stored_and_loaded_again(tmp_path):
         session.put("armscale/justina/sim/payload", msgpack.packb({"mass_kg": 0.25}), congestion_control=BLOCK)
         _wait_report(session, lambda r: r["state"] == "settled" and abs(r["mass_kg"] - 0.25) < 0.005, timeout_s=40)
         # With the object held, a tare would subtract it from every later weighing: refused, and the stored one kept.
-        refused = client.tare(1.0)
-        assert not refused.ok and refused.error is not None and "an object is held" in refused.error
+        refused = _armscale("tare", "--duration", "1", port=port)
+        assert refused.returncode == 1, refused
+        assert refused.stdout.startswith("tare refused: an object is held"), refused
         assert stored.read_text() == stored_text
+        # Cleared: the file goes, and reports name no tare.
+        cleared = _armscale("tare", "--clear", port=port)
+        assert cleared.returncode == 0 and cleared.stdout.startswith("tare cleared"), cleared
+        assert not stored.exists()
+        _wait_report(session, lambda r: r["tare"] == "none" and r["tare_covers_pose"] is None, timeout_s=10)
+
+
+def _armscale(*args: str, port: int) -> subprocess.CompletedProcess[str]:
+    command = [sys.executable, "-m", "armscale.deploy.cli", *args, "--connect", f"tcp/127.0.0.1:{port}"]
+    return subprocess.run(command, capture_output=True, text=True, timeout=60)
 
 
 def test_a_demo_after_a_tare_taken_at_another_pose_weighs_within_2_percent(tmp_path):

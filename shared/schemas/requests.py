@@ -38,3 +38,14 @@ class SimPayload(WireMessage):
         default=None, min_length=3, max_length=3,
         description="Object CoM in the grasp frame, m; default: the robot profile's grasp point.",
     )
+
+
+class SimPayloadResult(WireMessage):
+    """The sim gateway's reply to a ``sim/payload`` query: the object attached (or released), or why not."""
+
+    KEY = "sim/payload"
+    accepted: bool = Field(description="Whether the simulated arm now holds mass_kg (0: released).")
+    reason: str = Field(default="", max_length=160, description="Why the request was rejected; empty when accepted.")
+    mass_kg: float | None = Field(
+        default=None, ge=0, le=100, description="The mass now attached to the grasp frame, kg; null on a rejection."
+    )
