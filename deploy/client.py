@@ -16,7 +16,7 @@ from armscale.shared.keys import Keys
 from armscale.shared.schemas.base import WireMessage
 from armscale.shared.schemas.codec import DecodeError, decode, encode
 from armscale.shared.schemas.report import MassReport
-from armscale.shared.schemas.requests import Goal, GoalResult, SimPayload, SimPayloadResult
+from armscale.shared.schemas.requests import CurrentGoal, Goal, GoalResult, SimPayload, SimPayloadResult
 from armscale.shared.schemas.tare import TareRequest, TareResult
 
 Answer = TypeVar("Answer", bound=WireMessage)
@@ -83,6 +83,10 @@ class StackClient:
         the goal makes it take the same goal twice, which re-plans to where the arm is already headed.
         """
         return self._ask(self.keys.goal, encode(Goal(q=q)), GoalResult, timeout_s, "the controller")
+
+    def current_goal(self, timeout_s: float = 2.0) -> CurrentGoal:
+        """The goal the controller is taking the arm to (``q`` None: none yet)."""
+        return self._ask(self.keys.current_goal, b"", CurrentGoal, timeout_s, "the controller")
 
     def send_payload(self, mass_kg: float, com_offset: list[float] | None = None,
                      timeout_s: float = 5.0) -> SimPayloadResult:

@@ -58,6 +58,10 @@ class Keys:
         return self.key("goal")
 
     @property
+    def current_goal(self) -> str:
+        return self.key("goal/current")
+
+    @property
     def sim_payload(self) -> str:
         return self.key("sim/payload")
 

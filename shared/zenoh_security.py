@@ -140,7 +140,7 @@ def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str,
         ],
         "controller": [
             *subscribes(keys.estimate_state), *subscribes(keys.goal), *serves(keys.goal),
-            *publishes(keys.torque_command),
+            *publishes(keys.torque_command), *publishes(keys.current_goal), *serves(keys.current_goal),
             *service_grants(keys, "controller"),
         ],
         "reporter": [
@@ -152,10 +152,12 @@ def grants(keys: Keys, subsystems: list[str], operators: list[str]) -> dict[str,
     }
     # A goal is a query (answered accepted or rejected) or, for older clients, a put (answered nothing).
     for name in subsystems:
-        table[name] = [*queries(keys.mass), *queries(keys.goal), *publishes(keys.goal)]
+        table[name] = [*queries(keys.mass), *queries(keys.goal), *publishes(keys.goal), *queries(keys.current_goal),
+                       *subscribes(keys.current_goal)]
     for name in operators:
         table[name] = [
             *queries(keys.mass), *queries(keys.goal), *publishes(keys.goal), *queries(keys.tare),
+            *queries(keys.current_goal), *subscribes(keys.current_goal),
             *publishes(keys.sim_payload), *queries(keys.sim_payload),
             *subscribes(keys.mass), *subscribes(keys.event), *subscribes(keys.heartbeat("*")),
             *subscribes(keys.supervisor_heartbeat("*")),
@@ -201,6 +203,7 @@ def size_caps(keys: Keys) -> dict[str, int]:
         keys.mass: 4096,                    # put and reply: 1031 B
         keys.event: 512,                    # 150 B
         keys.goal: 512,                     # put and query: 70 B; reply, 160-character reason: 185 B
+        keys.current_goal: 512,             # put and reply: 86 B
         keys.sim_payload: 512,              # put and query: 60 B; reply, 160-character reason: 188 B
         keys.tare: 16384,                   # the reply, with a 4096-character path: 4.8 KiB
         keys.heartbeat("*"): 1024,          # 200-character detail: 335 B

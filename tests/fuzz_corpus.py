@@ -30,7 +30,7 @@ from armscale.shared.schemas.event import PayloadEvent
 from armscale.shared.schemas.heartbeat import Heartbeat
 from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.report import MassReport
-from armscale.shared.schemas.requests import Goal, GoalResult, SimPayload, SimPayloadResult
+from armscale.shared.schemas.requests import CurrentGoal, Goal, GoalResult, SimPayload, SimPayloadResult
 from armscale.shared.schemas.tare import TareRequest, TareResult
 
 N_JOINTS = len(load_profile("justina").grasp_pose)
@@ -78,11 +78,11 @@ TARGETS: tuple[Target, ...] = (
     Target("heartbeat/estimator", Heartbeat, "reporter"),
 )
 
-UNDECODED_QUERYABLES = ("mass",)
-"""Queryables that answer whatever the query's payload is (the reporter's ``mass``)."""
+UNDECODED_QUERYABLES = ("mass", "goal/current")
+"""Queryables that answer whatever the query's payload is (the reporter's ``mass``, the controller's current goal)."""
 
 CLIENT_SCHEMAS: tuple[type[WireMessage], ...] = (
-    MassReport, PayloadEvent, TareResult, GoalResult, SimPayloadResult,
+    MassReport, PayloadEvent, TareResult, GoalResult, SimPayloadResult, CurrentGoal,
 )
 """Decoded by clients (deploy/client.py, ``armscale watch``) and the supervisor, not by a service."""
 
@@ -124,6 +124,7 @@ def template(schema: type[WireMessage], n: int = N_JOINTS) -> dict[str, Any]:
                                        poses=1, holds_everywhere=False),
         GoalResult: lambda: GoalResult(accepted=True, reason="", duration_s=2.5),
         SimPayloadResult: lambda: SimPayloadResult(accepted=True, reason="", mass_kg=0.25),
+        CurrentGoal: lambda: CurrentGoal(q=_joints(n), origin="accepted"),
     }
     return builders[schema]().model_dump(mode="python")
 

@@ -89,8 +89,15 @@ def test_a_goal_sent_before_the_controller_is_up_is_carried_out(stack: Stack) ->
 def test_a_restarted_controller_returns_to_the_last_goal(stack: Stack) -> None:
     stack.client.wait_for(SERVICES, timeout_s=STARTUP_S)
     _wait(lambda: stack.at(GRASP_POSE), MOVE_S, "at the first goal")
+    heard: list[dict] = []
+    subscriber = stack.session.declare_subscriber(
+        "armscale/justina/goal/current", lambda sample: heard.append(msgpack.unpackb(sample.payload.to_bytes())))
     result = stack.client.send_goal(SECOND_GOAL, timeout_s=10)
     assert result.accepted and result.duration_s is not None and result.duration_s > 1.0, result
+    # The current goal is latched: a late joiner asks, and a subscriber hears each change.
+    current = stack.client.current_goal()
+    assert current.origin == "accepted" and current.q == SECOND_GOAL, current
+    _wait(lambda: {"v": 1, "q": SECOND_GOAL, "origin": "accepted"} in heard, 5, "the change heard")
     # Killed mid-way: a controller that forgot the goal would hold the arm short of it.
     _wait(lambda: float(np.max(np.abs(stack.q() - np.array(GRASP_POSE)))) > 0.1, MOVE_S, "on the way")
     old = stack.supervisor.pids()["controller"]
@@ -100,6 +107,10 @@ def test_a_restarted_controller_returns_to_the_last_goal(stack: Stack) -> None:
     _wait(lambda: stack.supervisor.pids()["controller"] not in (None, old), 10, "controller restarted")
     _wait(lambda: stack.at(SECOND_GOAL), STARTUP_S + MOVE_S, "back on the way to the last goal, and there")
     assert stack.supervisor.last_exit_codes["controller"] == -signal.SIGKILL
+    resumed = stack.client.current_goal()
+    assert resumed.origin == "resumed" and resumed.q == SECOND_GOAL, resumed
+    _wait(lambda: any(h["origin"] == "resumed" for h in heard), 5, "the restarted controller's goal heard")
+    subscriber.undeclare()
 
 
 def test_a_wrong_length_goal_is_rejected_with_the_reason(stack: Stack) -> None:

@@ -35,7 +35,7 @@ from armscale.shared.schemas.event import PayloadEvent
 from armscale.shared.schemas.heartbeat import Heartbeat
 from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.report import MassReport
-from armscale.shared.schemas.requests import Goal, SimPayload
+from armscale.shared.schemas.requests import CurrentGoal, Goal, SimPayload, SimPayloadResult
 from armscale.shared.schemas.tare import TareRequest, TareResult
 from armscale.shared.zenoh_security import RouterSecurity, open_router, size_caps
 from armscale.shared.zenoh_session import UserPasswordSettings, ZenohSettings, ZenohUnavailableError, open_session
@@ -430,7 +430,9 @@ def _largest_legitimate_messages(joints: int) -> dict[str, list[WireMessage]]:
         KEYS.event: [PayloadEvent(robot="x" * 64, stamp=1e9, kind="change", mass_before_kg=99.5,
                                   mass_after_kg=99.5)],
         KEYS.goal: [Goal(q=values)],
-        KEYS.sim_payload: [SimPayload(mass_kg=99.5, com_offset=[1.5, 1.5, 1.5])],
+        KEYS.current_goal: [CurrentGoal(q=values, origin="accepted")],
+        KEYS.sim_payload: [SimPayload(mass_kg=99.5, com_offset=[1.5, 1.5, 1.5]),  # the put or query, the reply
+                           SimPayloadResult(accepted=False, reason="x" * 160, mass_kg=99.5)],
         KEYS.tare: [  # the query's payload and the reply
             TareRequest(duration_s=59.5, clear=False),
             TareResult(robot="x" * 64, ok=False, error="x" * 512, samples=big, rms_residual_nm=1.5,

@@ -34,7 +34,7 @@ from armscale.shared.heartbeat import HeartbeatPublisher
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.estimate import StateEstimate
-from armscale.shared.schemas.requests import Goal, GoalResult
+from armscale.shared.schemas.requests import CurrentGoal, Goal, GoalResult
 from armscale.shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag
 
 SERVICE = "controller"
@@ -82,6 +82,8 @@ class ControllerService:
         self.rejects = RejectCounter(self.log)
         self.trajectory: QuinticTrajectory | None = None
         self._pending_goal: np.ndarray | None = None
+        self.current = CurrentGoal(q=None, origin="none")
+        self._current_publisher: zenoh.Publisher | None = None
         self._previous: StateEstimate | None = None
         self._previous_at = 0.0
         self._payload_kg = 0.0
@@ -103,13 +105,19 @@ class ControllerService:
             requests = declared.enter_context(
                 session.declare_queryable(keys.goal, zenoh.handlers.RingChannel(16))
             )
+            # The current goal, latched: put on every change, and answered to a late joiner's query.
+            self._current_publisher = declared.enter_context(session.declare_publisher(
+                keys.current_goal, congestion_control=zenoh.CongestionControl.BLOCK))
+            current_queries = declared.enter_context(
+                session.declare_queryable(keys.current_goal, zenoh.handlers.RingChannel(16))
+            )
             declared.enter_context(session.liveliness().declare_token(keys.alive(SERVICE)))
             heartbeat = declared.enter_context(
                 self.context.heartbeat_publisher(SERVICE)
             )
             try:
                 self._resume_goal(GoalMemory.of_router(self.config.goal_dir, keys.robot, session))
-                self._loop(stop, publisher, goals, requests, heartbeat)
+                self._loop(stop, publisher, goals, requests, current_queries, heartbeat)
             finally:
                 self.log.info("stopping: %d torque clamps, %d resumes, %d rejected", self.controller.clamp_count,
                               self.resumes, self.rejects.total)
@@ -122,10 +130,16 @@ class ControllerService:
             self.log.info("no router: an accepted goal is not kept for a restarted controller")
         elif (goal := memory.load(self.robot.n)) is not None and self._check_goal(goal) is None:
             self._pending_goal = np.array(goal.q)
+            self._set_current(CurrentGoal(q=goal.q, origin="resumed"))
             self.log.info("resuming the last accepted goal %s (from %s)", np.round(goal.q, 3).tolist(), memory.path)
 
+    def _set_current(self, current: CurrentGoal) -> None:
+        self.current = current
+        if self._current_publisher is not None:
+            self._current_publisher.put(encode(current))
+
     def _loop(self, stop: StopFlag, publisher: zenoh.Publisher, goals: zenoh.Subscriber,
-              requests: zenoh.Queryable, heartbeat: HeartbeatPublisher) -> None:
+              requests: zenoh.Queryable, current_queries: zenoh.Queryable, heartbeat: HeartbeatPublisher) -> None:
         keys = self.keys
         while not stop.stopped:
             silent_s = time.monotonic() - self._previous_at
@@ -141,6 +155,9 @@ class ControllerService:
             while (query := requests.try_recv()) is not None:
                 with query:
                     query.reply(query.key_expr, encode(self._goal_request(query.payload)))
+            while (query := current_queries.try_recv()) is not None:
+                with query:  # whatever the payload: the one reply is the goal now
+                    query.reply(keys.current_goal, encode(self.current))
             item = self.inbox.get(timeout_s=heartbeat.poll_s)
             if item is None:
                 continue
@@ -180,6 +197,7 @@ class ControllerService:
             return GoalResult(accepted=False, reason=reason)
         q = np.array(goal.q)
         self._pending_goal = q
+        self._set_current(CurrentGoal(q=goal.q, origin="accepted"))
         duration_s = None
         if self._previous is not None:  # where the next quintic will start from (see _command)
             start = np.array(self._previous.q) if self.trajectory is None else self.trajectory.sample(

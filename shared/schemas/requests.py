@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, field_validator
 
 from armscale.shared.schemas.base import WireMessage, check_joint_count, joint_field
@@ -27,6 +29,19 @@ class GoalResult(WireMessage):
         description="Accepted: the move's expected length from the arm's last estimated pose, s; null before the "
         "controller has seen the arm, or on a rejection.",
     )
+
+
+class CurrentGoal(WireMessage):
+    """The goal the controller is taking the arm to: published on each change, and answered to a query."""
+
+    KEY = "goal/current"
+    q: list[float] | None = joint_field("The goal, rad; null while the controller holds the arm where it found it.")
+    origin: Literal["accepted", "resumed", "none"] = Field(
+        description="accepted: a goal sent to this controller; resumed: the last one a previous controller of this "
+        "stack accepted, taken up after a restart; none: no goal yet."
+    )
+
+    _lengths = field_validator("q")(check_joint_count)
 
 
 class SimPayload(WireMessage):
