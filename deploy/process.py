@@ -94,6 +94,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ConfigError as e:
         log.error("bad configuration: %s", e)
         return EXIT_CONFIG
+    # Before any thread starts (the orphan guard, Zenoh's runtime): they inherit the scheduling.
+    apply_realtime(config.realtime.get(args.service), log)
     stop = StopFlag().install()
     try:
         session = open_session(config.zenoh.for_service(args.service))
@@ -101,7 +103,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         log.error("%s", e)
         return EXIT_CONFIG
     with session:
-        apply_realtime(config.realtime.get(args.service), log)
         context = ServiceContext(session, Keys(config.robot), profile, robot, config.heartbeat,
                                  config.gateway.plant.sample_rate_hz, log, local_beats=_supervisor_pipe(),
                                  watch_router=config.zenoh.mode == "client", loop_qos=config.zenoh.loop)

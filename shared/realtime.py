@@ -6,8 +6,11 @@ SCHED_FIFO process the CPU whenever it is runnable, ahead of every normal proces
 the cores it is given (``bench/busy_machine.py`` measures both). Both need privilege (CAP_SYS_NICE, or an
 RLIMIT_RTPRIO at least the priority); without it the process runs on as it would have, with one warning.
 
-Threads started afterwards inherit both: apply them first thing, before the Zenoh session starts its own.
-Processes started afterwards inherit the affinity, not the priority (SCHED_RESET_ON_FORK).
+Threads and processes started afterwards inherit both: apply them first thing, before the Zenoh session starts
+its threads (with SCHED_RESET_ON_FORK, a thread would start on the normal scheduler: a Zenoh receive thread then
+waits behind the CPU-bound work, and the real-time main thread behind it for the GIL; measured, that was no better
+than no priority at all). A process with no priority of its own that inherited one (a service the supervisor
+started) goes back to the normal scheduler.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ class RealtimeConfig(BaseModel):
 def apply_realtime(config: RealtimeConfig | None, log: logging.Logger) -> list[str]:
     """Give this process the priority and affinity ``config`` asks for; what could not be had is logged once, as one
     warning, and returned (empty when everything asked for is in force)."""
+    if config is None or config.priority is None:
+        _leave_inherited_priority(log)
     if config is None:
         return []
     missing: list[str] = []
@@ -47,8 +52,7 @@ def apply_realtime(config: RealtimeConfig | None, log: logging.Logger) -> list[s
             missing.append(f"CPU affinity {config.cpus} ({e.strerror or e})")
     if config.priority is not None:
         try:
-            # Reset on fork: a process this one starts (the supervisor's services) gets its own, or none.
-            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(config.priority))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(config.priority))
             applied.append(f"SCHED_FIFO priority {config.priority}")
         except OSError as e:  # EPERM: no CAP_SYS_NICE and RLIMIT_RTPRIO too low
             missing.append(f"real-time priority {config.priority} ({e.strerror or e})")
@@ -58,3 +62,10 @@ def apply_realtime(config: RealtimeConfig | None, log: logging.Logger) -> list[s
         log.warning("not permitted here, running without: %s; grant CAP_SYS_NICE or raise RLIMIT_RTPRIO "
                     "(docs/safety.md, real time)", "; ".join(missing))
     return missing
+
+
+def _leave_inherited_priority(log: logging.Logger) -> None:
+    """Back to the normal scheduler if this process inherited a real-time one (always permitted)."""
+    if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        log.info("scheduling: normal (a real-time priority inherited from the parent process dropped)")
