@@ -10,7 +10,8 @@ Modes:
 
 * ``normal``: every process on the normal scheduler.
 * ``priority``: ``[realtime]`` gives the supervisor (60), gateway (80), estimator and controller (70) SCHED_FIFO.
-* ``priority+cpu``: the same, and those four pinned to the last CPU (the burners and clients may run anywhere).
+* ``priority+cpu``: the same, and the gateway, estimator and controller pinned to the last CPU (the supervisor, the
+  burners and the clients may run anywhere).
 
 Columns: ``watchdog`` entries into the gateway's watchdog hold while the load runs (counted from ``joint_state``;
 the gateway's stop line also counts the one at start-up and the one when the controller stops first), how many of
@@ -62,7 +63,10 @@ def _realtime(mode: str) -> dict[str, RealtimeConfig]:
     if mode == "normal":
         return {}
     cpus = [max(os.sched_getaffinity(0))] if mode == "priority+cpu" else None
-    return {name: RealtimeConfig(priority=priority, cpus=cpus) for name, priority in PRIORITIES.items()}
+    # The supervisor (its router) is left free: pinned with the three it starved behind them, read their beats
+    # late and restarted them (5 restarts in 20 s, measured).
+    return {name: RealtimeConfig(priority=priority, cpus=None if name == "supervisor" else cpus)
+            for name, priority in PRIORITIES.items()}
 
 
 class _WatchdogCounter:
