@@ -9,7 +9,8 @@ two poses: starting a client was what pushed the gateway into its watchdog hold 
 Modes:
 
 * ``normal``: every process on the normal scheduler.
-* ``priority``: ``[realtime]`` gives the supervisor (60), gateway (80), estimator and controller (70) SCHED_FIFO.
+* ``priority``: ``[realtime]`` gives the gateway (80), estimator and controller (70), supervisor (60) and reporter
+  (50) SCHED_FIFO.
 * ``priority+cpu``: the same, and the gateway, estimator and controller pinned to the last CPU (the supervisor, the
   burners and the clients may run anywhere).
 
@@ -51,7 +52,10 @@ from armscale.deploy.client import SERVICES, StackClient
 from armscale.shared.realtime import RealtimeConfig
 
 OTHER_POSE = [0.3, 0.2, 0.0, 0.9, 0.0, 0.6, 0.0]
-PRIORITIES = {"supervisor": 60, "gateway": 80, "estimator": 70, "controller": 70}
+PRIORITIES = {"supervisor": 60, "gateway": 80, "estimator": 70, "controller": 70, "reporter": 50}
+"""SCHED_FIFO priorities: the loop above the supervisor (its router), the reporter below it. The reporter is not in
+the loop, but the supervisor restarts it when its heartbeat stalls: at normal priority it was restarted twice in a
+minute beside the burners."""
 RESTART = re.compile(r" supervisor WARNING (\w+) .*; restarting in")
 """A supervisor's restart line: ``<service> killed by ... ; restarting in 0.20 s (restart #1)``."""
 CLIENT_WINDOW_S = 3.0

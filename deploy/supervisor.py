@@ -54,6 +54,7 @@ import zenoh
 from armscale.deploy.config import DeploymentConfig
 from armscale.shared.heartbeat import HeartbeatPublisher, HeartbeatTracker, LocalBeats, read_local_beats
 from armscale.shared.keys import Keys
+from armscale.shared.realtime import children_on_normal
 from armscale.shared.service import EXIT_CONFIG, EXIT_OK, StopFlag
 from armscale.shared.zenoh_security import open_router
 from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
@@ -362,11 +363,12 @@ class Supervisor:
         beats_read, beats_write = os.pipe()
         try:
             env = {**self._env, LocalBeats.ENV: str(beats_write), LocalBeats.SUPERVISOR_ENV: str(os.getpid())}
-            process = subprocess.Popen(
-                [sys.executable, *command, "--config", str(self._config_file)],
-                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, errors="replace",
-                start_new_session=True, env=env, pass_fds=(beats_write,),
-            )
+            with children_on_normal():  # each service takes the scheduling of its own [realtime] section
+                process = subprocess.Popen(
+                    [sys.executable, *command, "--config", str(self._config_file)],
+                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, errors="replace",
+                    start_new_session=True, env=env, pass_fds=(beats_write,),
+                )
         except BaseException:
             os.close(beats_read)
             raise

@@ -10,13 +10,16 @@ Threads and processes started afterwards inherit both: apply them first thing, b
 its threads (with SCHED_RESET_ON_FORK, a thread would start on the normal scheduler: a Zenoh receive thread then
 waits behind the CPU-bound work, and the real-time main thread behind it for the GIL; measured, that was no better
 than no priority at all). A process with no priority of its own that inherited one (a service the supervisor
-started) goes back to the normal scheduler.
+started) goes back to the normal scheduler; a supervisor starts its services on it (:func:`children_on_normal`),
+so that none spends its start-up (seconds of imports) ahead of the loop.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+from collections.abc import Iterator
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -69,3 +72,20 @@ def _leave_inherited_priority(log: logging.Logger) -> None:
     if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         log.info("scheduling: normal (a real-time priority inherited from the parent process dropped)")
+
+
+@contextlib.contextmanager
+def children_on_normal() -> Iterator[None]:
+    """Processes this thread starts meanwhile begin on the normal scheduler, whatever its own (SCHED_RESET_ON_FORK,
+    set for the block only: threads it starts afterwards inherit its priority again)."""
+    policy = os.sched_getscheduler(0)
+    if policy not in (os.SCHED_FIFO, os.SCHED_RR):
+        yield
+        return
+    param = os.sched_getparam(0)
+    os.sched_setscheduler(0, policy | os.SCHED_RESET_ON_FORK, param)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(PermissionError):  # clearing the flag needs CAP_SYS_NICE; kept, it only resets more
+            os.sched_setscheduler(0, policy, param)

@@ -46,6 +46,8 @@ CONFIG_CASES: dict[str, ConfigCase] = {
     "unknown_key": ConfigCase("reporter.publish_rate: Extra inputs are not permitted",
                               tables="[reporter]\npublish_rate = 10\n"),
     "unknown_robot": ConfigCase("robot: unknown robot 'nosuchrobot' (shipped robots:", top='robot = "nosuchrobot"\n'),
+    "realtime_priority": ConfigCase("realtime.gateway.priority: Input should be less than or equal to 98",
+                                    tables="[realtime.gateway]\npriority = 99\n"),
     "motors_not_the_arm": ConfigCase(f"gateway.dynamixel: 1 joints configured, the arm has {len(_JUSTINA.grasp_pose)}",
                                      dynamixel='joints = [{ id = 1, model = "XM430-W350" }]\n'),
     "friction_model_not_published": ConfigCase("estimator.friction: servo 'mx64' has no m1 parameters",

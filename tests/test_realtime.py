@@ -1,0 +1,107 @@
+"""Real-time priority and CPU affinity (shared/realtime.py), each case in a process of its own."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+PROBE = textwrap.dedent("""
+    import json, logging, os, sys, threading
+    from armscale.shared.realtime import RealtimeConfig, apply_realtime
+
+    records = []
+    class Keep(logging.Handler):
+        def emit(self, record):
+            records.append((record.levelname, record.getMessage()))
+    log = logging.getLogger("probe")
+    log.addHandler(Keep())
+    log.setLevel(logging.INFO)
+    if sys.argv[2] == "unprivileged":
+        os.setuid(65534)  # nobody: no CAP_SYS_NICE, RLIMIT_RTPRIO 0
+    config = None if sys.argv[1] == "none" else RealtimeConfig.model_validate_json(sys.argv[1])
+    missing = apply_realtime(config, log)
+    seen = {}
+    def look():  # a thread started afterwards, as Zenoh's are
+        seen["policy"] = os.sched_getscheduler(threading.get_native_id())
+    thread = threading.Thread(target=look)
+    thread.start()
+    thread.join()
+    print(json.dumps({"missing": missing, "policy": os.sched_getscheduler(0), "thread_policy": seen["policy"],
+                      "cpus": sorted(os.sched_getaffinity(0)), "records": records}))
+""")
+
+
+def _probe(config: str, who: str = "root", priority_of_parent: int | None = None) -> dict:
+    def parent_priority() -> None:
+        if priority_of_parent is not None:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority_of_parent))
+
+    done = subprocess.run([sys.executable, "-c", PROBE, config, who], capture_output=True, text=True, timeout=60,
+                          preexec_fn=parent_priority)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def _permitted() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
+def test_priority_and_affinity_reach_the_threads_started_afterwards():
+    cpu = max(os.sched_getaffinity(0))
+    seen = _probe(json.dumps({"priority": 10, "cpus": [cpu]}))
+    assert seen["missing"] == [] and seen["policy"] == os.SCHED_FIFO and seen["thread_policy"] == os.SCHED_FIFO
+    assert seen["cpus"] == [cpu]
+    assert [level for level, _ in seen["records"]] == ["INFO"]  # "scheduling: ..." and no warning
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="dropping privileges needs root")
+def test_where_not_permitted_it_runs_on_with_one_warning():
+    seen = _probe(json.dumps({"priority": 10, "cpus": [4096]}), who="unprivileged")
+    assert seen["policy"] == os.SCHED_OTHER
+    assert len(seen["missing"]) == 2 and "real-time priority 10" in seen["missing"][1]
+    warnings = [message for level, message in seen["records"] if level == "WARNING"]
+    assert len(warnings) == 1 and "CPU affinity [4096]" in warnings[0] and "real-time priority 10" in warnings[0]
+
+
+@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
+def test_a_process_that_asks_for_none_drops_an_inherited_priority():
+    seen = _probe("none", priority_of_parent=5)
+    assert seen["policy"] == os.SCHED_OTHER and seen["thread_policy"] == os.SCHED_OTHER
+    assert any("inherited" in message for _, message in seen["records"])
+
+
+@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
+def test_a_real_time_supervisor_starts_its_services_on_the_normal_scheduler():
+    """A child starting at the supervisor's priority would spend its seconds of imports ahead of the loop."""
+    from armscale.shared.realtime import children_on_normal
+
+    probe = "import os; print(os.sched_getscheduler(0))"
+
+    def start() -> int:
+        return int(subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True).stdout)
+
+    def as_supervisor() -> None:  # in a thread of its own, so that this test's process keeps its scheduling
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(5))
+        seen["plain"] = start()
+        with children_on_normal():
+            seen["spawned"] = start()
+        seen["after"] = os.sched_getscheduler(0)
+
+    import threading
+
+    seen: dict[str, int] = {}
+    thread = threading.Thread(target=as_supervisor)
+    thread.start()
+    thread.join()
+    assert seen == {"plain": os.SCHED_FIFO, "spawned": os.SCHED_OTHER, "after": os.SCHED_FIFO}
