@@ -199,12 +199,12 @@ def size_caps(keys: Keys) -> dict[str, int]:
         keys.joint_state: 1024,             # 7 joints, 120-character safe_reason: 322 B
         keys.torque_command: 512,           # 116 B
         keys.estimate_state: 512,           # 186 B
-        keys.estimate_mass: 2048,           # 838 B with the CoM, its σ, 256-character tare and calibration
-        keys.mass: 4096,                    # put and reply: 1031 B
+        keys.estimate_mass: 2048,           # 868 B with the CoM, its σ, bounds, 256-character tare and calibration
+        keys.mass: 4096,                    # put and reply: 1059 B
         keys.event: 512,                    # 150 B
         keys.goal: 512,                     # put and query: 70 B; reply, 160-character reason: 185 B
         keys.current_goal: 512,             # put and reply: 86 B
-        keys.sim_payload: 512,              # put and query: 60 B; reply, 160-character reason: 188 B
+        keys.sim_payload: 512,              # put and query: 60 B; reply, 160-character reason: 200 B
         keys.tare: 16384,                   # the reply, with a 4096-character path: 4.8 KiB
         keys.heartbeat("*"): 1024,          # 200-character detail: 335 B
         keys.supervisor_heartbeat("*"): 1024,  # the same, on heartbeat/supervisor/<host>

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from armscale.services.estimator.core import ControlState, EstimatorConfig, EstimatorTick, MassEstimator
 from armscale.services.estimator.tare import TareData
@@ -44,13 +44,19 @@ class EstimatorServiceConfig(BaseModel):
         "characters once expanded). None (the default): no tare is loaded, and one taken lasts as long as the process.",
     )
 
+    @field_validator("tare_file")
+    @classmethod
+    def _short_enough_to_name(cls, path: Path | None) -> Path | None:
+        # Every estimate names the file: it must fit the wire's field, with the longest robot name in it.
+        longest = len(str(path.expanduser()).replace("{robot}", "r" * 64)) if path is not None else 0
+        if longest > STATE_NAME_MAX:
+            raise ValueError(f"at most {STATE_NAME_MAX} characters once expanded, {{robot}} counted as 64")
+        return path
+
     def tare_path(self, robot: str) -> Path | None:
         if self.tare_file is None:
             return None
-        path = Path(str(self.tare_file).replace("{robot}", robot)).expanduser()
-        if len(str(path)) > STATE_NAME_MAX:
-            raise ValueError(f"tare_file is longer than {STATE_NAME_MAX} characters: {path}")
-        return path
+        return Path(str(self.tare_file).replace("{robot}", robot)).expanduser()
 
 
 class EstimatorService:
