@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from armscale.deploy.client import SERVICES, StackClient
 from armscale.deploy.config import DeploymentConfig
@@ -23,8 +24,9 @@ from armscale.deploy.simulate import Trace, summarize
 from armscale.deploy.supervisor import Supervisor
 from armscale.gateway.sim.actuators import ActuatorConfig
 from armscale.shared.keys import Keys
-from armscale.shared.profiles import load_profile
+from armscale.shared.profiles import load_profile, load_robot
 from armscale.shared.schemas.codec import DecodeError, decode
+from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.estimate import MassEstimate, StateEstimate
 from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.report import MassReport
@@ -50,6 +52,8 @@ class DemoOptions:
     tare_file: Path | None = None
     """The tare to weigh with (loaded, and replaced if one is taken meanwhile); None: none, whatever the deployment
     names, so that a demo's result never depends on a tare some earlier run left."""
+    record: Path | None = None
+    """An MCAP file to record every key of the run to (``armscale record``'s format)."""
 
 
 @dataclass
@@ -61,6 +65,8 @@ class _Recorder:
     joint: list[JointState] = field(default_factory=list)
     state: dict[int, StateEstimate] = field(default_factory=dict)
     mass: dict[int, MassEstimate] = field(default_factory=dict)
+    desired: dict[int, TorqueCommand] = field(default_factory=dict)
+    """Commands by the seq of the sample they answer."""
     report: MassReport | None = None
 
     def on(self, cls: type, store: str):
@@ -74,7 +80,7 @@ class _Recorder:
                 if isinstance(target, list):
                     target.append(message)
                 elif isinstance(target, dict):
-                    target[message.seq] = message
+                    target[message.answers_seq if isinstance(message, TorqueCommand) else message.seq] = message
                 else:
                     setattr(self, store, message)
 
@@ -120,12 +126,15 @@ def _drive(stack: ExitStack, config: DeploymentConfig, goal: list[float], keys: 
     """Start the stack, put the goal, watch until settled, query the mass."""
     stack.enter_context(Supervisor(config))
     session = stack.enter_context(open_session(config.zenoh))
+    if options.record is not None:
+        _record(stack, session, config, options)
     client = StackClient(session, config.robot)
     client.wait_for(SERVICES, timeout_s=30.0)
     subscribers = [
         session.declare_subscriber(keys.joint_state, recorder.on(JointState, "joint")),
         session.declare_subscriber(keys.estimate_state, recorder.on(StateEstimate, "state")),
         session.declare_subscriber(keys.estimate_mass, recorder.on(MassEstimate, "mass")),
+        session.declare_subscriber(keys.torque_command, recorder.on(TorqueCommand, "desired")),
         session.declare_subscriber(keys.mass, recorder.on(MassReport, "report")),
     ]
     client.put_goal(list(goal))
@@ -134,6 +143,18 @@ def _drive(stack: ExitStack, config: DeploymentConfig, goal: list[float], keys: 
     for subscriber in subscribers:
         subscriber.undeclare()
     return final
+
+
+def _record(stack: ExitStack, session: zenoh.Session, config: DeploymentConfig, options: DemoOptions) -> None:
+    from armscale.deploy.record import McapRecorder, deployment_attachments
+
+    assert options.record is not None
+    profile = load_profile(config.robot)
+    metadata = {"source": "armscale demo", "true_mass_kg": repr(options.mass_kg), "gateway": options.gateway,
+                "method": config.estimator.method}
+    attachments = deployment_attachments(config.model_dump_json(), config.estimator_service.tare_path(config.robot))
+    recorder = stack.enter_context(McapRecorder(options.record, profile, load_robot(profile), metadata, attachments))
+    recorder.declare(session, stack)
 
 
 def _summarize_demo(config: DeploymentConfig, options: DemoOptions, recorder: _Recorder,
@@ -203,7 +224,7 @@ def _watch(recorder: _Recorder, options: DemoOptions) -> None:
 def _trace(recorder: _Recorder) -> Trace:
     with recorder.lock:
         joints = list(recorder.joint)
-        states, masses = dict(recorder.state), dict(recorder.mass)
+        states, masses, desired = dict(recorder.state), dict(recorder.mass), dict(recorder.desired)
     # The demo stops listening while the gateway still publishes: the last samples have no estimate yet.
     while joints and joints[-1].seq not in masses:
         joints.pop()
@@ -211,12 +232,7 @@ def _trace(recorder: _Recorder) -> Trace:
     if not joints:
         return trace
     q = np.array([j.q for j in joints])
-    window = max(1, round(SMOOTHING_S / max(joints[1].stamp - joints[0].stamp, 1e-3))) if len(joints) > 1 else 1
-    # Trailing mean over the last `window` samples (fewer at the start), no edge effects at the end.
-    sums = np.cumsum(np.vstack([np.zeros(q.shape[1]), q]), axis=0)
-    starts = np.maximum(np.arange(len(q)) + 1 - window, 0)
-    ends = np.arange(len(q)) + 1
-    smoothed = (sums[ends] - sums[starts]) / (ends - starts)[:, np.newaxis]
+    smoothed = smoothed_positions(q, np.array([j.stamp for j in joints]))
     for i, joint in enumerate(joints):
         estimate = masses.get(joint.seq)
         state = states.get(joint.seq)
@@ -225,7 +241,24 @@ def _trace(recorder: _Recorder) -> Trace:
         trace.q_true.append(smoothed[i])
         if state is not None:
             trace.q_ekf.append(np.array(state.q))
+        command = desired.get(joint.seq)
+        trace.q_desired.append(np.full(q.shape[1], np.nan) if command is None or command.q_desired is None
+                               else np.array(command.q_desired))
         trace.mass.append(math.nan if estimate is None or estimate.mass_kg is None else estimate.mass_kg)
         trace.std.append(math.inf if estimate is None or estimate.std_kg is None else estimate.std_kg)
         trace.reason.append("none" if estimate is None else estimate.reason)
     return trace
+
+
+def smoothed_positions(q: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """Trailing mean of ``q`` (samples, n) over SMOOTHING_S (fewer samples at the start), no edge effects at the end.
+
+    What ``summarize`` takes for the true positions where only measured ones exist (the demo, a replay).
+    """
+    if len(q) == 0:
+        return q
+    window = max(1, round(SMOOTHING_S / max(float(stamps[1] - stamps[0]), 1e-3))) if len(q) > 1 else 1
+    sums = np.cumsum(np.vstack([np.zeros(q.shape[1]), q]), axis=0)
+    starts = np.maximum(np.arange(len(q)) + 1 - window, 0)
+    ends = np.arange(len(q)) + 1
+    return (sums[ends] - sums[starts]) / (ends - starts)[:, np.newaxis]

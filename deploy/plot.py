@@ -20,56 +20,99 @@ def plot_result(result: SimulationResult, path: Path) -> None:
     plot_trace(result.trace, result.summary, config.mass_kg, config.estimator.method, title, path)
 
 
-def plot_trace(trace: Trace, summary: dict[str, object], true_mass: float, method: str, title: str, path: Path) -> None:
-    """The same figure from any trace; series that were not recorded (empty) are left out."""
+def plot_trace(trace: Trace, summary: dict[str, object], true_mass: float | None, method: str, title: str,
+               path: Path) -> None:
+    """The same figure from any trace; series that were not recorded (empty) are left out.
+
+    Per joint: desired (the controller's trajectory), measured and EKF positions. Below: the estimate with
+    ±2σ on an axis zoomed around the true mass, and its relative error, %, on an axis of its own with the
+    ±2% settle band. Without a true mass (``None`` or 0) the mass axis is zoomed around the last estimate
+    and the error axis is left out.
+    """
     t = np.array(trace.t)
-    q_meas = np.array(trace.q_measured)
-    n = q_meas.shape[1]
-    series = [
-        (trace.q_measured, "measured", {"color": "0.7", "lw": 0.6}),
-        (trace.q_smo, "SMO", {"color": "tab:orange", "lw": 0.6}),
-        (trace.q_ekf, "EKF", {"color": "tab:blue", "lw": 1.0}),
-        (trace.q_desired, "desired", {"color": "k", "lw": 0.8, "ls": "--"}),
-    ]
-    recorded = [(np.array(values), label, style) for values, label, style in series if len(values) == t.size]
+    n = np.array(trace.q_measured).shape[1]
+    known = true_mass is not None and true_mass > 0
     cols = 2
-    rows = (n + 1) // cols + 1
-    fig, axes = plt.subplots(rows, cols, figsize=(11, 2.2 * rows), sharex=True)
-    flat = axes.ravel()
+    joint_rows = (n + 1) // cols
+    rows = joint_rows + (2 if known else 1)
+    fig = plt.figure(figsize=(11, 2.1 * joint_rows + 2.6 * (rows - joint_rows)))
+    grid = fig.add_gridspec(rows, cols, height_ratios=[1.0] * joint_rows + [1.3] * (rows - joint_rows))
+    first = None
     for j in range(n):
-        ax = flat[j]
-        for values, label, style in recorded:
-            ax.plot(t, values[:, j], label=label, **style)
-        ax.set_ylabel(f"q{j + 1} [rad]")
-        ax.tick_params(labelbottom=True)
+        ax = fig.add_subplot(grid[j // cols, j % cols], sharex=first)
+        first = first or ax
+        _plot_joint(ax, trace, t, j)
         if j == 0:
             ax.legend(fontsize=7, ncol=4, loc="best")
-    for ax in flat[n:-cols]:
-        ax.set_visible(False)
-    gs = flat[-cols].get_gridspec()
-    for ax in flat[-cols:]:
-        ax.remove()
-    mass_ax = fig.add_subplot(gs[-1, :], sharex=flat[0])
     mass = np.array(trace.mass)
     std = np.array(trace.std)
-    finite = np.isfinite(std)
-    mass_ax.plot(t, mass, color="tab:green", lw=1.0, label=f"estimate ({method})")
-    mass_ax.fill_between(t, np.where(finite, mass - 2 * std, np.nan), np.where(finite, mass + 2 * std, np.nan),
-                         color="tab:green", alpha=0.2, label="±2σ")
-    mass_ax.axhline(true_mass, color="k", lw=0.8, label="true mass")
-    if true_mass > 0:
-        mass_ax.axhspan(true_mass * (1 - SETTLE_BAND), true_mass * (1 + SETTLE_BAND), color="0.85", zorder=0)
     stop = summary.get("stop_time_s")
-    if isinstance(stop, float):
-        mass_ax.axvline(stop, color="tab:red", lw=0.8, ls=":", label="arm at rest")
-    finite_mass = mass[np.isfinite(mass)]
-    if finite_mass.size:
-        top = max(2.0 * true_mass, float(np.percentile(finite_mass, 99)) * 1.1, 0.05)
-        mass_ax.set_ylim(min(0.0, float(np.percentile(finite_mass, 1))), top)
-    mass_ax.set_xlabel("time [s]")
-    mass_ax.set_ylabel("mass [kg]")
-    mass_ax.legend(fontsize=7, ncol=5, loc="lower right")
+    mass_ax = fig.add_subplot(grid[joint_rows, :], sharex=first)
+    _plot_mass(mass_ax, t, mass, std, true_mass if known else None, method)
+    axes = [mass_ax]
+    if known:
+        assert true_mass is not None
+        error_ax = fig.add_subplot(grid[joint_rows + 1, :], sharex=first)
+        _plot_error(error_ax, t, mass, std, true_mass)
+        axes.append(error_ax)
+    for ax in axes:
+        if isinstance(stop, float):
+            ax.axvline(stop, color="tab:red", lw=0.8, ls=":", label="arm at rest")
+        ax.legend(fontsize=7, ncol=5, loc="upper right")
+    axes[-1].set_xlabel("time [s]")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _plot_joint(ax: plt.Axes, trace: Trace, t: np.ndarray, j: int) -> None:
+    series = [
+        (trace.q_measured, "measured", {"color": "0.6", "lw": 0.6}),
+        (trace.q_smo, "SMO", {"color": "tab:orange", "lw": 0.6}),
+        (trace.q_ekf, "EKF", {"color": "tab:blue", "lw": 1.0}),
+        (trace.q_desired, "desired", {"color": "k", "lw": 0.9, "ls": "--"}),
+    ]
+    for values, label, style in series:
+        if len(values) == t.size:
+            ax.plot(t, np.array(values)[:, j], label=label, **style)
+    ax.set_ylabel(f"q{j + 1} [rad]")
+    ax.tick_params(labelbottom=True, labelsize=8)
+
+
+def _plot_mass(ax: plt.Axes, t: np.ndarray, mass: np.ndarray, std: np.ndarray, true_mass: float | None,
+               method: str) -> None:
+    finite = np.isfinite(std) & np.isfinite(mass)
+    ax.plot(t, mass, color="tab:green", lw=1.0, label=f"estimate ({method})")
+    ax.fill_between(t, np.where(finite, mass - 2 * std, np.nan), np.where(finite, mass + 2 * std, np.nan),
+                    color="tab:green", alpha=0.25, label="±2σ")
+    valid = mass[np.isfinite(mass)]
+    centre = true_mass if true_mass is not None else (float(valid[-1]) if valid.size else None)
+    if true_mass is not None:
+        ax.axhline(true_mass, color="k", lw=0.8, label=f"true mass {true_mass:g} kg")
+        ax.axhspan(true_mass * (1 - SETTLE_BAND), true_mass * (1 + SETTLE_BAND), color="0.88", zorder=0,
+                   label="±2%")
+    if centre is not None and centre > 0 and valid.size:
+        # Zoomed around the truth: wide enough for nearly every estimate, never so wide that ±2% is a hairline.
+        spread = float(np.percentile(np.abs(valid - centre), 98)) / centre
+        half = min(max(1.3 * spread, 4 * SETTLE_BAND), 1.0) * centre
+        ax.set_ylim(centre - half, centre + half)
+    ax.set_ylabel("mass [kg]")
+    ax.tick_params(labelbottom=True, labelsize=8)
+
+
+def _plot_error(ax: plt.Axes, t: np.ndarray, mass: np.ndarray, std: np.ndarray, true_mass: float) -> None:
+    error = 100.0 * (mass - true_mass) / true_mass
+    band = 100.0 * 2 * std / true_mass
+    finite = np.isfinite(error) & np.isfinite(band)
+    ax.axhspan(-100 * SETTLE_BAND, 100 * SETTLE_BAND, color="0.88", zorder=0, label="±2%")
+    ax.fill_between(t, np.where(finite, error - band, np.nan), np.where(finite, error + band, np.nan),
+                    color="tab:purple", alpha=0.2, label="±2σ")
+    ax.plot(t, error, color="tab:purple", lw=1.0, label="relative error")
+    ax.axhline(0.0, color="k", lw=0.8)
+    valid = error[np.isfinite(error)]
+    if valid.size:
+        late = valid[valid.size // 2:]  # the second half: where a reader looks for the settled error
+        half = min(max(1.5 * float(np.percentile(np.abs(late), 98)), 3 * 100 * SETTLE_BAND / 2), 50.0)
+        ax.set_ylim(-half, half)
+    ax.set_ylabel("error [%]")

@@ -253,4 +253,4 @@ class ControllerService:
         payload_kg = self._payload(state, now)
         command = self.controller.command(q_hat, v_hat, q_d, v_d, payload_kg)
         return TorqueCommand(answers_stamp=state.stamp, answers_seq=state.seq, tau=command.tau.tolist(),
-                             payload_mass_kg=payload_kg)
+                             payload_mass_kg=payload_kg, q_desired=q_d.tolist())

@@ -3,7 +3,7 @@
 Publishes ``estimate/state`` (for the controller) and ``estimate/mass`` (for the reporter) for
 every sample, the state as soon as the EKF has it and the mass after the mass work (core.py), so that the
 control loop never waits for the least squares. A gap in the sample sequence longer than
-RESET_GAP_SAMPLES, or a sequence that goes backwards (the gateway restarted), re-initialises the
+stream.RESET_GAP_SAMPLES, or a sequence that goes backwards (the gateway restarted), re-initialises the
 estimator from the next sample.
 """
 
@@ -18,9 +18,9 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from armscale.services.estimator.core import ControlState, EstimatorConfig, EstimatorTick, MassEstimator
+from armscale.services.estimator.stream import SampleStream
 from armscale.services.estimator.tare import TareData
 from armscale.shared.heartbeat import HeartbeatPublisher
-from armscale.shared.joint_sample import JointSample
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from armscale.shared.schemas.estimate import STATE_NAME_MAX, StateEstimate
 from armscale.shared.schemas.joint_state import JointState
@@ -28,8 +28,6 @@ from armscale.shared.schemas.tare import TareRequest, TareResult
 from armscale.shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag
 
 SERVICE = "estimator"
-RESET_GAP_SAMPLES = 25
-"""Samples missed (100 ms at 250 Hz) after which the observers restart rather than integrate across."""
 
 
 UNSAVED_TARE = "unsaved"
@@ -77,8 +75,7 @@ class EstimatorService:
         )
         self.inbox = Inbox(maxsize=64)
         self.rejects = RejectCounter(self.log)
-        self._last_seq: int | None = None
-        self.resets = 0
+        self.stream = SampleStream(self.estimator, self.log)
         self.tare_path = process.tare_path(profile.name)
         self.calibration = "none"  # the calibration in force, named in every estimate (#11 fills it)
         self._tare_query: zenoh.Query | None = None
@@ -102,7 +99,7 @@ class EstimatorService:
             try:
                 self._loop(stop, state_pub, mass_pub, tare_queries, heartbeat)
             finally:
-                self.log.info("stopping: %d resets, %d rejected, %d dropped", self.resets, self.rejects.total,
+                self.log.info("stopping: %d resets, %d rejected, %d dropped", self.stream.resets, self.rejects.total,
                               self.inbox.overflows)
                 if self._tare_query is not None:
                     self._reply_tare(TareResult(robot=self.robot_name, ok=False, error="the estimator is stopping"))
@@ -236,29 +233,11 @@ class EstimatorService:
 
     def _step(self, message: JointState, state_pub: zenoh.Publisher) -> EstimatorTick:
         """Put ``estimate/state`` for ``message`` as soon as the EKF has it, then do the mass work."""
-        sample = JointSample.from_message(message)
-        last = self._last_seq
-        self._last_seq = message.seq
-        restart = last is None or message.seq <= last or message.seq - last > RESET_GAP_SAMPLES
-        if restart:
-            tick = self._restart(sample, last)
-            state = ControlState(tick.q_ekf, tick.v_ekf, tick.confident_mass_kg)
-        else:
-            state = self.estimator.state_step(sample)
-        state_pub.put(encode(StateEstimate(
-            stamp=message.stamp, seq=message.seq, q=state.q.tolist(), dq=state.v.tolist(),
-            payload_mass_kg=state.payload_kg,
-        )))
-        return tick if restart else self.estimator.mass_step(sample, state)
 
-    def _restart(self, sample: JointSample, last: int | None) -> EstimatorTick:
-        if last is None or sample.seq <= last:
-            # A first sample, or one from a new gateway run (a new arm, for all we know): weigh afresh.
-            if last is not None:
-                self.log.warning("sample %d after %d: a new gateway run; weighing afresh", sample.seq, last)
-            self.resets += 1
-            return self.estimator.reset(sample)
-        # The same run after a gap: the observers cannot integrate across it, the weighing carries on.
-        self.log.warning("sample %d after %d: resuming after a gap, the mass fit kept", sample.seq, last)
-        self.resets += 1
-        return self.estimator.reset(sample, resume=True)
+        def publish(state: ControlState) -> None:
+            state_pub.put(encode(StateEstimate(
+                stamp=message.stamp, seq=message.seq, q=state.q.tolist(), dq=state.v.tolist(),
+                payload_mass_kg=state.payload_kg,
+            )))
+
+        return self.stream.step(message, publish)

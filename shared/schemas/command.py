@@ -20,4 +20,10 @@ class TorqueCommand(WireMessage):
         "point), kg: the gateway's hold carries it when commands stop. 0: none, or not known.",
     )
 
-    _lengths = field_validator("tau")(check_joint_count)
+    q_desired: list[float] | None = Field(
+        default=None, min_length=1, max_length=64,
+        description="The trajectory's joint positions the command tracks at answers_stamp, rad (for logs and plots; "
+        "the gateway ignores it). null: not sent.",
+    )
+
+    _lengths = field_validator("tau", "q_desired")(check_joint_count)

@@ -1,0 +1,225 @@
+"""``armscale replay``: the estimator and reporter offline over a recording's ``joint_state`` stream.
+
+The samples go in as recorded (their order, stamps and sequence numbers), through the estimator
+service's own :class:`SampleStream`, so a new gateway run or a gap restarts the estimate as it did
+live. The estimator is configured as the recorded deployment was (``deployment.json``, with its tare
+``tare.json``, when the recording carries them), or from ``--config``; ``--method`` overrides the method.
+Nothing depends on the clock or on chance: the same file gives the same output.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+
+from armscale.deploy.config import DeploymentConfig
+from armscale.deploy.demo import smoothed_positions
+from armscale.deploy.record import DEPLOYMENT_ATTACHMENT, METADATA_NAME, MSGPACK, TARE_ATTACHMENT
+from armscale.deploy.simulate import Trace, summarize
+from armscale.services.estimator.core import EstimatorConfig, MassEstimator
+from armscale.services.estimator.stream import SampleStream
+from armscale.services.estimator.tare import TareCorrection, TareData
+from armscale.services.reporter.reporter import Reporter
+from armscale.shared.keys import Keys
+from armscale.shared.profiles import ProfileError, load_profile, load_robot
+from armscale.shared.schemas.codec import DecodeError, decode
+from armscale.shared.schemas.command import TorqueCommand
+from armscale.shared.schemas.estimate import MassEstimate
+from armscale.shared.schemas.joint_state import JointState
+from armscale.shared.schemas.report import MassReport
+
+log = logging.getLogger("armscale.replay")
+
+
+class RecordingError(ValueError):
+    """A file that is not an armscale recording that can be replayed; the message says why."""
+
+
+@dataclass
+class Recording:
+    """What a replay needs from an MCAP file written by ``armscale record``."""
+
+    metadata: dict[str, str]
+    attachments: dict[str, bytes]
+    joint_states: list[JointState] = field(default_factory=list)
+    """In recorded order."""
+    desired: dict[int, list[float]] = field(default_factory=dict)
+    """Trajectory positions of the commands, by the seq they answer."""
+    live_estimates: list[MassEstimate] = field(default_factory=list)
+    live_report: MassReport | None = None
+    """The last mass report recorded."""
+    undecodable: int = 0
+
+
+def read_recording(path: Path) -> Recording:
+    try:
+        with path.open("rb") as stream:
+            reader = make_reader(stream)
+            metadata = next((m.metadata for m in reader.iter_metadata() if m.name == METADATA_NAME), None)
+            if metadata is None:
+                raise RecordingError(f"{path} has no '{METADATA_NAME}' metadata: not written by armscale record")
+            attachments = {a.name: bytes(a.data) for a in reader.iter_attachments()}
+            recording = Recording(dict(metadata), attachments)
+            _read_messages(reader, recording, Keys(metadata["robot"]), len(metadata["joints"].split(",")))
+    except OSError as e:
+        raise RecordingError(f"cannot read {path}: {e.strerror or e}") from e
+    except (McapError, KeyError, ValueError) as e:
+        if isinstance(e, RecordingError):
+            raise
+        raise RecordingError(f"{path} is not a readable armscale recording: {e}") from e
+    if not recording.joint_states:
+        raise RecordingError(f"{path} holds no joint_state message")
+    return recording
+
+
+def _read_messages(reader, recording: Recording, keys: Keys, n: int) -> None:
+    topics = [keys.joint_state, keys.torque_command, keys.estimate_mass, keys.mass]
+    # File order is arrival order, the order the live estimator took the samples in.
+    for _, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+        if channel.message_encoding != MSGPACK:
+            continue
+        try:
+            if channel.topic == keys.joint_state:
+                recording.joint_states.append(decode(message.data, JointState, n))
+            elif channel.topic == keys.torque_command:
+                command = decode(message.data, TorqueCommand, n)
+                if command.q_desired is not None:
+                    recording.desired[command.answers_seq] = command.q_desired
+            elif channel.topic == keys.estimate_mass:
+                recording.live_estimates.append(decode(message.data, MassEstimate, n))
+            else:
+                recording.live_report = decode(message.data, MassReport, n)
+        except DecodeError:
+            recording.undecodable += 1  # the live services dropped these too
+
+
+@dataclass
+class ReplayResult:
+    summary: dict[str, object]
+    trace: Trace
+    true_mass_kg: float | None
+
+
+def deployment_of(recording: Recording, config: DeploymentConfig | None) -> DeploymentConfig:
+    """``config`` if given, else the recorded deployment, else the defaults for the recorded robot."""
+    if config is not None:
+        return config
+    data = recording.attachments.get(DEPLOYMENT_ATTACHMENT)
+    if data is not None:
+        return DeploymentConfig.model_validate_json(data)
+    return DeploymentConfig(robot=recording.metadata["robot"])
+
+
+def replay(recording: Recording, config: DeploymentConfig | None = None, method: str | None = None,
+           true_mass_kg: float | None = None, from_start: bool = False) -> ReplayResult:
+    """Run the estimator and reporter over ``recording``; ``true_mass_kg`` default: the recorded one, if any.
+
+    The replay starts at the sample of the first live estimate recorded, where the live estimator is
+    known to have started (it may have come up after the recorder), unless ``from_start``; with the
+    recorded deployment and method it then reproduces the live estimates sample for sample.
+    """
+    deployment = deployment_of(recording, config)
+    robot_name = recording.metadata["robot"]
+    try:
+        profile = load_profile(robot_name)
+    except ProfileError as e:
+        raise RecordingError(f"the recorded robot cannot be loaded: {e}") from e
+    robot = load_robot(profile)
+    estimator_config = deployment.estimator if method is None else EstimatorConfig.model_validate(
+        {**deployment.estimator.model_dump(), "method": method})
+    estimator = MassEstimator(
+        robot, profile.smo_lambda, profile.smo_alpha, profile.grasp_point(), estimator_config,
+        1.0 / deployment.gateway.plant.sample_rate_hz, np.array(profile.grasp_pose),
+    )
+    tare = recording.attachments.get(TARE_ATTACHMENT) if config is None else None
+    if tare is not None:
+        estimator.tare = TareCorrection(robot, TareData.model_validate(json.loads(tare)))
+    stream = SampleStream(estimator, log)
+    reporter = Reporter(profile.name, deployment.reporter)
+    if true_mass_kg is None and "true_mass_kg" in recording.metadata:
+        true_mass_kg = float(recording.metadata["true_mass_kg"])
+
+    trace = Trace()
+    events: list[dict[str, object]] = []
+    tick = None
+    samples = recording.joint_states[_start_index(recording, from_start):]
+    for message in samples:
+        tick = stream.step(message)
+        trace.t.append(message.stamp)
+        trace.q_measured.append(np.array(message.q))
+        trace.q_ekf.append(tick.q_ekf)
+        desired = recording.desired.get(message.seq)
+        trace.q_desired.append(np.full(robot.n, np.nan) if desired is None else np.array(desired))
+        trace.mass.append(math.nan if tick.mass_kg is None else tick.mass_kg)
+        trace.std.append(tick.std_kg)
+        trace.reason.append(tick.reason)
+        trace.payload_changes.append(tick.payload_changes)
+        reporter.update(tick.mass_estimate(message.seq, estimator_config.method), wall_time=message.stamp)
+        events += [{"time_s": round(e.stamp, 3), "kind": e.kind, "mass_before_kg": round(e.mass_before_kg, 5),
+                    "mass_after_kg": round(e.mass_after_kg, 5)} for e in reporter.take_events()]
+    trace.q_true = list(smoothed_positions(np.array(trace.q_measured), np.array(trace.t)))
+    report = reporter.report(trace.t[-1])
+    summary = summarize(trace, 0.0 if true_mass_kg is None else true_mass_kg)
+    if true_mass_kg is None:
+        summary["true_mass_kg"] = None
+    summary.update(
+        method=estimator_config.method, robot=profile.name, samples=len(trace.t), resets=stream.resets,
+        events=events, report_state=report.state, report_mass_kg=_rounded(report.mass_kg),
+        catalog_match=report.catalog_match, catalog_probability=report.catalog_probability,
+        source=recording.metadata.get("source", "armscale record"),
+    )
+    if tick is not None and tick.com_offset_m is not None and np.all(np.isfinite(tick.com_offset_m)):
+        summary["com_offset_m"] = [round(float(c), 5) for c in tick.com_offset_m]
+    summary["replay_from_seq"] = samples[0].seq
+    summary.update(_live(recording, samples, trace))
+    return ReplayResult(summary, trace, true_mass_kg)
+
+
+def _start_index(recording: Recording, from_start: bool) -> int:
+    if from_start or not recording.live_estimates:
+        return 0
+    first = recording.live_estimates[0].seq
+    return next((i for i, j in enumerate(recording.joint_states) if j.seq == first), 0)
+
+
+def _live(recording: Recording, samples: list[JointState], trace: Trace) -> dict[str, object]:
+    """What the live run said, from the recording, and how far the replay is from its last estimate, at its sample."""
+    live = next((e for e in reversed(recording.live_estimates) if e.mass_kg is not None), None)
+    report = recording.live_report
+    out: dict[str, object] = {
+        "live_estimated_mass_kg": None if live is None else _rounded(live.mass_kg),
+        "live_report_mass_kg": None if report is None else _rounded(report.mass_kg),
+        "live_report_state": None if report is None else report.state,
+        "replay_vs_live_pct": None,
+    }
+    if live is not None and live.mass_kg:
+        index = next((i for i in range(len(samples) - 1, -1, -1) if samples[i].seq == live.seq), None)
+        replayed = None if index is None else trace.mass[index]
+        if replayed is not None and math.isfinite(replayed):
+            out["replay_vs_live_pct"] = round(100.0 * (replayed - live.mass_kg) / live.mass_kg, 6)
+    return out
+
+
+def _rounded(value: float | None) -> float | None:
+    return None if value is None else round(value, 5)
+
+
+def replay_lines(summary: dict[str, object], plot: Path | None) -> str:
+    """The lines ``armscale replay`` adds under simulate's summary."""
+    live, offset = summary["live_estimated_mass_kg"], summary["replay_vs_live_pct"]
+    lines = [
+        f"  report state    {summary['report_state']}",
+        f"  live run        {'n/a' if live is None else f'{live:.4f} kg'}"
+        f" (replay at its sample: {'n/a' if offset is None else f'{offset:+.4f}%'}), {summary['samples']} samples "
+        f"replayed from seq {summary['replay_from_seq']}",
+    ]
+    if plot is not None:
+        lines.append(f"  plot            {plot}")
+    return "\n".join(lines)
