@@ -18,6 +18,7 @@ from stack_helpers import GRASP_POSE, free_port, plain_session, query_report, st
 from armscale.deploy.client import SERVICES, StackClient
 from armscale.deploy.config import DeploymentConfig, load_config
 from armscale.deploy.demo import DemoOptions, run_demo
+from armscale.deploy.replay import read_recording, replay
 from armscale.deploy.supervisor import Supervisor
 from armscale.shared.zenoh_session import open_session
 
@@ -303,12 +304,19 @@ def test_service_exits_2_on_bad_config_or_no_zenoh(tmp_path, service):
     assert "cannot join Zenoh" in proc.stderr and "Traceback" not in proc.stderr
 
 
-def test_demo_on_the_emulated_dynamixel_bus_is_accurate():
-    """The whole stack with the Dynamixel gateway on a pty, the emulator backed by the plant."""
-    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", live=False))
+def test_demo_on_the_emulated_dynamixel_bus_is_accurate_and_replays(tmp_path):
+    """The whole stack with the Dynamixel gateway on a pty, the emulator backed by the plant; then its recording
+    replayed offline, with the stamps the gateway gave its samples."""
+    recording = tmp_path / "dynamixel.mcap"
+    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", live=False,
+                                                              record=recording))
     assert summary["gateway"] == "dynamixel"
     assert summary["report_state"] == "settled"
     assert abs(summary["error_pct"]) <= 3.0
+    replayed = replay(read_recording(recording)).summary
+    assert abs(replayed["replay_vs_live_pct"]) <= 0.5, replayed
+    assert abs(replayed["estimated_mass_kg"] - summary["estimated_mass_kg"]) <= 0.005 * summary["estimated_mass_kg"], (
+        replayed, summary)
 
 
 def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_mass():
