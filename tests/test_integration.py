@@ -315,8 +315,8 @@ def test_demo_on_the_emulated_dynamixel_bus_is_accurate_and_replays(tmp_path):
     assert abs(summary["error_pct"]) <= 3.0
     replayed = replay(read_recording(recording)).summary
     assert abs(replayed["replay_vs_live_pct"]) <= 0.5, replayed
-    assert abs(replayed["estimated_mass_kg"] - summary["estimated_mass_kg"]) <= 0.005 * summary["estimated_mass_kg"], (
-        replayed, summary)
+    live = replayed["live_estimated_mass_kg"]
+    assert abs(replayed["estimated_mass_kg"] - live) <= 0.005 * live, replayed
 
 
 def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_mass():
