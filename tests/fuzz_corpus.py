@@ -98,7 +98,8 @@ def template(schema: type[WireMessage], n: int = N_JOINTS) -> dict[str, Any]:
     builders: dict[type[WireMessage], Any] = {
         JointState: lambda: JointState(stamp=1.5, seq=3, q=_joints(n), tau=_joints(n), safe_state="hold",
                                        safe_reason="watchdog: no valid command for 50 ms"),
-        TorqueCommand: lambda: TorqueCommand(answers_stamp=1.5, answers_seq=3, tau=_joints(n)),
+        TorqueCommand: lambda: TorqueCommand(answers_stamp=1.5, answers_seq=3, tau=_joints(n), payload_mass_kg=0.25,
+                                             q_desired=_joints(n)),
         StateEstimate: lambda: StateEstimate(stamp=1.5, seq=3, q=_joints(n), dq=_joints(n), payload_mass_kg=0.25),
         MassEstimate: lambda: MassEstimate(stamp=1.5, seq=3, mass_kg=0.25, std_kg=0.01, reason="still",
                                            method="lsq", payload_changes=1, change_from_kg=0.0, change_to_kg=0.25,
