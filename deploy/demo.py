@@ -238,6 +238,7 @@ def _trace(recorder: _Recorder) -> Trace:
         state = states.get(joint.seq)
         trace.t.append(joint.stamp)
         trace.q_measured.append(q[i])
+        trace.safe_state.append(joint.safe_state)
         trace.q_true.append(smoothed[i])
         if state is not None:
             trace.q_ekf.append(np.array(state.q))

@@ -76,8 +76,18 @@ def _plot_joint(ax: plt.Axes, trace: Trace, t: np.ndarray, j: int) -> None:
     for values, label, style in series:
         if len(values) == t.size:
             ax.plot(t, np.array(values)[:, j], label=label, **style)
+    if len(trace.safe_state) == t.size:
+        for k, (start, end) in enumerate(_held_spans(t, trace.safe_state)):
+            ax.axvspan(start, end, color="tab:red", alpha=0.12, lw=0, label="gateway holds" if k == 0 else None)
     ax.set_ylabel(f"q{j + 1} [rad]")
     ax.tick_params(labelbottom=True, labelsize=8)
+
+
+def _held_spans(t: np.ndarray, states: list[str]) -> list[tuple[float, float]]:
+    """Time spans in which the gateway was in a safe state of its own (not following commands)."""
+    held = np.array([state != "active" for state in states])
+    edges = np.flatnonzero(np.diff(np.concatenate([[False], held, [False]]).astype(int)))
+    return [(float(t[a]), float(t[min(b, t.size - 1)])) for a, b in zip(edges[::2], edges[1::2], strict=True)]
 
 
 def _plot_mass(ax: plt.Axes, t: np.ndarray, mass: np.ndarray, std: np.ndarray, true_mass: float | None,

@@ -154,6 +154,7 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
         tick = stream.step(message)
         trace.t.append(message.stamp)
         trace.q_measured.append(np.array(message.q))
+        trace.safe_state.append(message.safe_state)
         trace.q_ekf.append(tick.q_ekf)
         desired = recording.desired.get(message.seq)
         trace.q_desired.append(np.full(robot.n, np.nan) if desired is None else np.array(desired))

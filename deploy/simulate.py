@@ -100,6 +100,8 @@ class Trace:
     std: list[float] = field(default_factory=list)
     reason: list[str] = field(default_factory=list)
     payload_changes: list[int] = field(default_factory=list)
+    safe_state: list[str] = field(default_factory=list)
+    """The gateway's safe state per sample (joint_state's), where it is known: demo and replay."""
 
 
 @dataclass
