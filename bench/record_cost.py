@@ -3,12 +3,14 @@
 The embedded stack (sim gateway in real time, 250 Hz) runs on a free loopback port, holding the object
 at the grasp pose after the paper's goal. Per phase of ``--seconds`` each:
 
-* stack CPU %: CPU seconds of the supervisor's process tree (router, gateway, estimator, controller,
-  reporter) over wall seconds, in % of one core;
+* services CPU %: CPU seconds of the gateway, estimator, controller and reporter processes over wall
+  seconds, in % of one core;
+* router CPU %: this process's, where the supervisor runs the Zenoh router (which sends every message
+  once more, to the recorder);
 * recorder CPU %: the same for the ``armscale record`` process (nothing without it);
 * MB/min: the recording's size per minute of recording.
 
-    python bench/record_cost.py [--seconds 30] [--json]
+    python bench/record_cost.py [--seconds 30] [--output FILE.mcap] [--json]
 
 The machine is shared: compare the two phases of one run, not numbers across runs.
 """
@@ -37,7 +39,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from stack_helpers import free_port
 
 COLUMNS = [
-    Column("phase", "phase"), Column("seconds", "s", ".1f"), Column("stack_cpu_pct", "stack CPU %", ".1f"),
+    Column("phase", "phase"), Column("seconds", "s", ".1f"), Column("services_cpu_pct", "services CPU %", ".1f"),
+    Column("router_cpu_pct", "router CPU %", ".1f"),
     Column("recorder_cpu_pct", "recorder CPU %", ".1f"), Column("messages", "messages"),
     Column("mb_per_min", "MB/min", ".2f"),
 ]
@@ -65,9 +68,14 @@ def _tree_cpu_s(root: int) -> float:
     return total
 
 
-def _stack_cpu_s() -> float:
-    """The supervisor runs in this process: its children's CPU plus this process's own (the router's threads)."""
-    return sum(_tree_cpu_s(child) for child in _children(os.getpid())) + sum(os.times()[:2])
+def _stack_cpu_s() -> tuple[float, float]:
+    """CPU seconds of the services (this process's children) and of this process (supervisor and router)."""
+    return sum(_tree_cpu_s(child) for child in _children(os.getpid())), sum(os.times()[:2])
+
+
+def _percent(before: tuple[float, float], after: tuple[float, float], wall: float) -> dict[str, float]:
+    services, router = (100 * (a - b) / wall for a, b in zip(after, before, strict=True))
+    return {"services_cpu_pct": services, "router_cpu_pct": router}
 
 
 def _children(pid: int) -> list[int]:
@@ -85,6 +93,7 @@ def _children(pid: int) -> list[int]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=30.0, help="length of each phase, s (default 30)")
+    parser.add_argument("--output", type=Path, metavar="FILE.mcap", help="keep the recording here (default: discarded)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     port = free_port()
@@ -103,9 +112,9 @@ def main() -> None:
         cpu0, wall0 = _stack_cpu_s(), time.monotonic()
         time.sleep(args.seconds)
         wall = time.monotonic() - wall0
-        rows.append({"phase": "without recorder", "seconds": wall,
-                     "stack_cpu_pct": 100 * (_stack_cpu_s() - cpu0) / wall})
-        path = Path(tmp) / "cost.mcap"
+        rows.append({"phase": "without recorder", "seconds": wall, **_percent(cpu0, _stack_cpu_s(), wall)})
+        path = args.output or Path(tmp) / "cost.mcap"
+        path.unlink(missing_ok=True)
         recorder = subprocess.Popen(
             [sys.executable, "-m", "armscale.deploy.cli", "record", str(path), "--connect", endpoint, "--json"],
             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
@@ -116,14 +125,14 @@ def main() -> None:
         cpu0, recorder0, wall0 = _stack_cpu_s(), _tree_cpu_s(recorder.pid), time.monotonic()
         time.sleep(args.seconds)
         wall = time.monotonic() - wall0
-        stack_cpu, recorder_cpu = _stack_cpu_s() - cpu0, _tree_cpu_s(recorder.pid) - recorder0
+        stack_cpu, recorder_cpu = _percent(cpu0, _stack_cpu_s(), wall), _tree_cpu_s(recorder.pid) - recorder0
         recorder.send_signal(signal.SIGINT)
         out, _ = recorder.communicate(timeout=60)
         if recorder.returncode != 0:
             raise SystemExit(f"armscale record exited {recorder.returncode}")
         stats = json.loads(out.splitlines()[-1])
         rows.append({
-            "phase": "with recorder", "seconds": wall, "stack_cpu_pct": 100 * stack_cpu / wall,
+            "phase": "with recorder", "seconds": wall, **stack_cpu,
             "recorder_cpu_pct": 100 * recorder_cpu / wall, "messages": sum(stats["messages"].values()),
             "mb_per_min": path.stat().st_size / 1e6 / stats["duration_s"] * 60,
         })

@@ -22,6 +22,8 @@ import contextlib
 import json
 import logging
 import queue
+import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -229,12 +231,17 @@ def deployment_attachments(config_json: str, tare_path: Path | None) -> dict[str
 
 def record_for(session: zenoh.Session, recorder: McapRecorder, duration_s: float | None,
                progress: bool, stop: threading.Event | None = None) -> RecordingStats:
-    """Record until ``duration_s`` has passed (None: until ``stop`` is set or Ctrl-C), with a progress line."""
-    import sys
+    """Record until ``duration_s`` has passed (None: until ``stop`` is set, Ctrl-C or SIGTERM), with a progress line.
 
+    From the main thread SIGTERM stops the recording in order too, so that a stopped service manager's
+    recorder still leaves a complete file (its summary and index are written at the end).
+    """
     stop = stop or threading.Event()
     started = time.monotonic()
     with contextlib.ExitStack() as declared:
+        if threading.current_thread() is threading.main_thread():
+            previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+            declared.callback(signal.signal, signal.SIGTERM, previous)
         recorder.declare(session, declared)
         try:
             while not stop.is_set():

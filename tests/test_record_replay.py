@@ -9,16 +9,20 @@ from __future__ import annotations
 
 import json
 import math
+import signal
+import subprocess
+import sys
 
 import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
-from stack_helpers import free_port, stack_config
+from stack_helpers import free_port, stack_config, wait_until
 
 from armscale.deploy.cli import main
 from armscale.deploy.demo import DemoOptions, run_demo
 from armscale.deploy.record import FAMILIES, family_of, json_schema
 from armscale.deploy.replay import RecordingError, read_recording, replay
+from armscale.deploy.supervisor import Supervisor
 from armscale.shared.schemas.codec import decode
 
 MASS_KG = 0.25
@@ -155,3 +159,27 @@ def test_replay_refuses_what_is_not_a_recording(tmp_path, capsys):
     assert main(["replay", str(junk)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("armscale replay: ") and err.count("\n") == 1
+
+
+def test_record_command_stopped_by_sigterm_leaves_a_complete_file(tmp_path):
+    """``armscale record`` as a process, on a running stack, until SIGTERM: what it says it wrote is in the file."""
+    port = free_port()
+    path = tmp_path / "up.mcap"
+    with Supervisor(stack_config(port, initial_payload_kg=MASS_KG), log_sink=lambda line: None):
+        recorder = subprocess.Popen(
+            [sys.executable, "-m", "armscale.deploy.cli", "record", str(path), "--connect", f"tcp/127.0.0.1:{port}",
+             "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        try:
+            wait_until(lambda: path.exists() and path.stat().st_size > 50_000, 60, "the recording growing")
+        finally:
+            recorder.send_signal(signal.SIGTERM)
+            out, err = recorder.communicate(timeout=30)
+    assert recorder.returncode == 0, err
+    said = json.loads(out.splitlines()[-1])
+    assert str(path) in out and said["path"] == str(path)
+    summary, messages, _, _ = _messages(path)
+    by_id = {c.topic: summary.statistics.channel_message_counts.get(i, 0) for i, c in summary.channels.items()}
+    assert {topic: count for topic, count in by_id.items() if count} == said["messages"]
+    assert by_id["armscale/justina/joint_state"] == by_id["/justina/joint_states"] > 0
+    assert len(messages) == sum(said["messages"].values())

@@ -21,7 +21,7 @@ from stack_helpers import free_port, stack_config
 from armscale.deploy.supervisor import Supervisor
 
 pytest.importorskip("foxglove")
-from websockets.sync.client import connect  # noqa: E402
+from websockets.sync.client import connect
 
 TOPICS = ("/justina/joint_states", "/justina/mass", "/robot_description", "/tf")
 
