@@ -1,7 +1,8 @@
 """What recording costs: CPU of the stack with and without ``armscale record``, and MCAP bytes per minute.
 
 The embedded stack (sim gateway in real time, 250 Hz) runs on a free loopback port, holding the object
-at the grasp pose after the paper's goal. Per phase of ``--seconds`` each:
+at the grasp pose after the paper's goal. Phases of ``--seconds`` alternate without and with a recorder
+(``--rounds`` times, as the shared machine's load drifts), and each reports:
 
 * services CPU %: CPU seconds of the gateway, estimator, controller and reporter processes over wall
   seconds, in % of one core;
@@ -10,7 +11,7 @@ at the grasp pose after the paper's goal. Per phase of ``--seconds`` each:
 * recorder CPU %: the same for the ``armscale record`` process (nothing without it);
 * MB/min: the recording's size per minute of recording.
 
-    python bench/record_cost.py [--seconds 30] [--output FILE.mcap] [--json]
+    python bench/record_cost.py [--seconds 30] [--rounds 2] [--output FILE.mcap] [--json]
 
 The machine is shared: compare the two phases of one run, not numbers across runs.
 """
@@ -39,7 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from stack_helpers import free_port
 
 COLUMNS = [
-    Column("phase", "phase"), Column("seconds", "s", ".1f"), Column("services_cpu_pct", "services CPU %", ".1f"),
+    Column("round", "round"), Column("phase", "phase"), Column("seconds", "s", ".1f"),
+    Column("services_cpu_pct", "services CPU %", ".1f"),
     Column("router_cpu_pct", "router CPU %", ".1f"),
     Column("recorder_cpu_pct", "recorder CPU %", ".1f"), Column("messages", "messages"),
     Column("mb_per_min", "MB/min", ".2f"),
@@ -90,9 +92,41 @@ def _children(pid: int) -> list[int]:
     return found
 
 
+def _without(seconds: float) -> dict[str, object]:
+    cpu0, wall0 = _stack_cpu_s(), time.monotonic()
+    time.sleep(seconds)
+    wall = time.monotonic() - wall0
+    return {"phase": "without recorder", "seconds": wall, **_percent(cpu0, _stack_cpu_s(), wall)}
+
+
+def _with(seconds: float, endpoint: str, path: Path) -> dict[str, object]:
+    path.unlink(missing_ok=True)
+    recorder = subprocess.Popen(
+        [sys.executable, "-m", "armscale.deploy.cli", "record", str(path), "--connect", endpoint, "--json"],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )
+    while not path.exists() or path.stat().st_size == 0:
+        time.sleep(0.1)
+    time.sleep(2.0)  # past its start-up (imports, the session), which a long recording does not see
+    cpu0, recorder0, wall0 = _stack_cpu_s(), _tree_cpu_s(recorder.pid), time.monotonic()
+    time.sleep(seconds)
+    wall = time.monotonic() - wall0
+    stack_cpu, recorder_cpu = _percent(cpu0, _stack_cpu_s(), wall), _tree_cpu_s(recorder.pid) - recorder0
+    recorder.send_signal(signal.SIGINT)
+    out, _ = recorder.communicate(timeout=60)
+    if recorder.returncode != 0:
+        raise SystemExit(f"armscale record exited {recorder.returncode}")
+    stats = json.loads(out.splitlines()[-1])
+    return {
+        "phase": "with recorder", "seconds": wall, **stack_cpu, "recorder_cpu_pct": 100 * recorder_cpu / wall,
+        "messages": sum(stats["messages"].values()), "mb_per_min": path.stat().st_size / 1e6 / stats["duration_s"] * 60,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=30.0, help="length of each phase, s (default 30)")
+    parser.add_argument("--rounds", type=int, default=2, help="alternations without / with (default 2)")
     parser.add_argument("--output", type=Path, metavar="FILE.mcap", help="keep the recording here (default: discarded)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
@@ -109,33 +143,9 @@ def main() -> None:
         client.wait_for(SERVICES, timeout_s=30.0)
         client.send_goal(load_profile(config.robot).grasp_pose)
         time.sleep(8.0)  # the move and the weighing, so that both phases see the arm holding still
-        cpu0, wall0 = _stack_cpu_s(), time.monotonic()
-        time.sleep(args.seconds)
-        wall = time.monotonic() - wall0
-        rows.append({"phase": "without recorder", "seconds": wall, **_percent(cpu0, _stack_cpu_s(), wall)})
-        path = args.output or Path(tmp) / "cost.mcap"
-        path.unlink(missing_ok=True)
-        recorder = subprocess.Popen(
-            [sys.executable, "-m", "armscale.deploy.cli", "record", str(path), "--connect", endpoint, "--json"],
-            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-        )
-        while not path.exists() or path.stat().st_size == 0:
-            time.sleep(0.1)
-        time.sleep(2.0)  # past its start-up (imports, the session), which a long recording does not see
-        cpu0, recorder0, wall0 = _stack_cpu_s(), _tree_cpu_s(recorder.pid), time.monotonic()
-        time.sleep(args.seconds)
-        wall = time.monotonic() - wall0
-        stack_cpu, recorder_cpu = _percent(cpu0, _stack_cpu_s(), wall), _tree_cpu_s(recorder.pid) - recorder0
-        recorder.send_signal(signal.SIGINT)
-        out, _ = recorder.communicate(timeout=60)
-        if recorder.returncode != 0:
-            raise SystemExit(f"armscale record exited {recorder.returncode}")
-        stats = json.loads(out.splitlines()[-1])
-        rows.append({
-            "phase": "with recorder", "seconds": wall, **stack_cpu,
-            "recorder_cpu_pct": 100 * recorder_cpu / wall, "messages": sum(stats["messages"].values()),
-            "mb_per_min": path.stat().st_size / 1e6 / stats["duration_s"] * 60,
-        })
+        for round_ in range(1, args.rounds + 1):
+            rows.append({"round": round_, **_without(args.seconds)})
+            rows.append({"round": round_, **_with(args.seconds, endpoint, args.output or Path(tmp) / "cost.mcap")})
     emit(rows, COLUMNS, args.json, title=f"cost of recording, {args.seconds:.0f} s per phase (2 shared cores)")
 
 

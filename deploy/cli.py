@@ -14,7 +14,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from armscale.deploy import tare_command
+from armscale.deploy import recording_commands, tare_command
 from armscale.deploy.config import DeploymentConfig
 from armscale.services.estimator.core import METHODS
 from armscale.shared.profiles import DEFAULT_ROBOT, ProfileError, load_profile, shipped_robots
@@ -104,36 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
                       help="weigh with the tare stored in FILE (default: no tare, whatever the deployment names)")
     demo.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every key of the run to an MCAP file")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
-    record = commands.add_parser(
-        "record", help="record every key of a running stack to an MCAP file (raw msgpack and ROS 2 channels)",
-        description="Subscribe to every key of one robot and write it to FILE.mcap: the msgpack bytes with a JSON "
-        "Schema per message family, plus ROS 2 JointState, mass and /tf channels that Foxglove and Rerun show as "
-        "they are. Until --duration or Ctrl-C.",
-    )
-    record.add_argument("file", type=Path, metavar="FILE.mcap", help="the recording to write (replaced if it exists)")
-    record.add_argument("--duration", type=float, metavar="S", help="seconds to record (default: until Ctrl-C)")
-    record.add_argument("--json", action="store_true", help="print what was recorded as JSON on the last line")
-    _client_options(record)
-    replay = commands.add_parser(
-        "replay", help="run the estimator offline over a recording and print the summary simulate prints",
-        description="Feed the recorded joint_state stream, with its stamps, to the estimator and reporter as the "
-        "recorded deployment configured them, and compare the result with what the live run said. Deterministic.",
-    )
-    replay.add_argument("file", type=Path, metavar="FILE.mcap", help="a recording of armscale record or demo --record")
-    replay.add_argument("--method", choices=METHODS, help="estimation method (default: the recorded deployment's)")
-    replay.add_argument("--mass", type=float, metavar="KG", help="the true mass (default: the recorded one, if any)")
-    replay.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML to weigh with instead")
-    replay.add_argument("--from-start", action="store_true",
-                        help="feed every recorded sample (default: from the first the live estimator answered)")
-    replay.add_argument("--plot", type=Path, metavar="FILE.png", help="write the figure to a PNG")
-    replay.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
-    view = commands.add_parser(
-        "view", help="serve a running stack live to Foxglove (WebSocket on 127.0.0.1; needs armscale[view])",
-        description="A Foxglove WebSocket server streaming the ROS 2 channels of armscale record live, with the "
-        "URDF on /robot_description and /tf for the 3D panel. Open ws://127.0.0.1:PORT in Foxglove. Until Ctrl-C.",
-    )
-    view.add_argument("--port", type=int, default=8765, help="WebSocket port on 127.0.0.1 (default 8765)")
-    _client_options(view)
+    recording_commands.add_parsers(commands, _client_options)
     gateway = commands.add_parser(
         "gateway", help="run a gateway process on its own (the supervisor normally starts it)",
         description="Run the Dynamixel gateway: PING and check the motors, current mode, Bus Watchdog, torque on "
@@ -214,7 +185,7 @@ def _client_options(parser: argparse.ArgumentParser) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     commands = {"simulate": _simulate, "up": _up, "demo": _demo, "emulate": _emulate, "gateway": _gateway,
-                "record": _record, "replay": _replay, "view": _view}
+                **recording_commands.HANDLERS}
     try:
         return commands.get(args.command, _client_command)(args)
     except UsageError as e:
@@ -321,7 +292,7 @@ def _demo(args: argparse.Namespace) -> int:
         raise UsageError(f"--mass must be between 0 and 100 kg, got {args.mass}")
     if args.plot.suffix.lower() != ".png":
         raise UsageError(f"--plot must name a .png file, got {args.plot}")
-    _check_writable(args.record, ".mcap", "--record")
+    recording_commands.check_writable(args.record, ".mcap", "--record")
     config = _deployment(args)
     try:
         summary = run_demo(config, DemoOptions(mass_kg=args.mass, gateway=args.gateway, actuators=args.actuators,
@@ -334,93 +305,6 @@ def _demo(args: argparse.Namespace) -> int:
     if args.json:
         sys.stdout.write(json.dumps(summary) + "\n")
     return 0
-
-
-def _check_writable(path: Path | None, suffix: str, option: str) -> None:
-    if path is None:
-        return
-    if path.suffix.lower() != suffix:
-        raise UsageError(f"{option} must name a {suffix} file, got {path}")
-    if not path.parent.resolve().is_dir():
-        raise UsageError(f"{option}: no such directory: {path.parent}")
-
-
-def _record(args: argparse.Namespace) -> int:
-    from armscale.deploy.record import McapRecorder, record_for
-    from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
-
-    _check_writable(args.file, ".mcap", "FILE")
-    if args.duration is not None and not 0.0 < args.duration <= 86400.0:
-        raise UsageError(f"--duration must be in (0, 86400] s, got {args.duration}")
-    config = _deployment(args)
-    settings = config.zenoh if args.connect is None else config.zenoh.model_copy(update={"connect": [args.connect]})
-    profile = load_profile(config.robot)
-    from armscale.shared.profiles import load_robot
-
-    try:
-        with open_session(settings) as session, McapRecorder(args.file, profile, load_robot(profile),
-                                                              {"source": "armscale record"}) as recorder:
-            sys.stderr.write(f"recording armscale/{config.robot}/** to {args.file} (Ctrl-C stops)\n")
-            record_for(session, recorder, args.duration, progress=sys.stderr.isatty())
-    except ZenohUnavailableError as e:
-        raise UsageError(str(e)) from e
-    except OSError as e:
-        raise UsageError(f"cannot write {args.file}: {e.strerror or e}") from e
-    stats = recorder.stats
-    raw = {topic: count for topic, count in stats.messages.items() if not topic.startswith("/")}
-    sys.stdout.write(f"recorded {stats.total} messages over {stats.duration_s:.1f} s to {args.file}\n")
-    for topic, count in sorted(raw.items()):
-        sys.stdout.write(f"  {topic:<40} {count}\n")
-    if args.json:
-        sys.stdout.write(json.dumps({"path": str(args.file), "duration_s": round(stats.duration_s, 3),
-                                     "messages": stats.messages}) + "\n")
-    return 0
-
-
-def _replay(args: argparse.Namespace) -> int:
-    from armscale.deploy.replay import RecordingError, read_recording, replay, replay_lines
-
-    if args.plot is not None and args.plot.suffix.lower() != ".png":
-        raise UsageError(f"--plot must name a .png file, got {args.plot}")
-    if args.mass is not None and (not math.isfinite(args.mass) or not 0.0 < args.mass <= 100.0):
-        raise UsageError(f"--mass must be in (0, 100] kg, got {args.mass}")
-    config = None if args.config is None else _deployment(args)
-    try:
-        result = replay(read_recording(args.file), config, args.method, args.mass, args.from_start)
-    except RecordingError as e:
-        raise UsageError(str(e)) from e
-    summary = result.summary
-    if args.plot is not None:
-        from armscale.deploy.plot import plot_trace
-
-        title = f"armscale replay: {args.file.name}, {summary['robot']}, method {summary['method']}"
-        try:
-            plot_trace(result.trace, summary, result.true_mass_kg, str(summary["method"]), title, args.plot)
-        except OSError as e:
-            raise UsageError(f"cannot write {args.plot}: {e.strerror or e}") from e
-    sys.stdout.write(_human_summary(summary) + "\n" + replay_lines(summary, args.plot) + "\n")
-    if args.json:
-        sys.stdout.write(json.dumps(summary) + "\n")
-    return 0
-
-
-def _view(args: argparse.Namespace) -> int:
-    from armscale.shared.zenoh_session import ZenohUnavailableError
-
-    try:
-        from armscale.deploy.view import serve_until_signal
-    except ImportError as e:
-        raise UsageError(f"armscale view needs the foxglove-sdk package: pip install 'armscale[view]' ({e})") from e
-    if not 0 < args.port < 65536:
-        raise UsageError(f"--port must be in 1-65535, got {args.port}")
-    config = _deployment(args)
-    settings = config.zenoh if args.connect is None else config.zenoh.model_copy(update={"connect": [args.connect]})
-    try:
-        return serve_until_signal(settings, config.robot, args.port)
-    except ZenohUnavailableError as e:
-        raise UsageError(str(e)) from e
-    except OSError as e:
-        raise UsageError(f"cannot serve on 127.0.0.1:{args.port}: {e.strerror or e}") from e
 
 
 def _gateway(args: argparse.Namespace) -> int:
