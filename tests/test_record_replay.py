@@ -12,6 +12,7 @@ import math
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from mcap.reader import make_reader
@@ -19,13 +20,17 @@ from mcap_ros2.decoder import DecoderFactory
 from stack_helpers import free_port, stack_config, wait_until
 
 from armscale.deploy.cli import main
+from armscale.deploy.client import StackClient
 from armscale.deploy.demo import DemoOptions, run_demo
 from armscale.deploy.record import FAMILIES, family_of, json_schema
 from armscale.deploy.replay import RecordingError, read_recording, replay
 from armscale.deploy.supervisor import Supervisor
 from armscale.shared.schemas.codec import decode
+from armscale.shared.schemas.requests import Goal, SimPayload
+from armscale.shared.zenoh_session import open_session
 
 MASS_KG = 0.25
+GOAL = [0.3, 0.1, 0.1, 0.8, 0.1, 0.5, -0.2]
 
 
 @pytest.fixture(scope="module")
@@ -172,6 +177,12 @@ def test_record_command_stopped_by_sigterm_leaves_a_complete_file(tmp_path):
         )
         try:
             wait_until(lambda: path.exists() and path.stat().st_size > 50_000, 60, "the recording growing")
+            with open_session(stack_config(port).zenoh) as session:
+                client = StackClient(session, "justina")
+                # A goal query: the recorder sees it, and the controller's answer is still the one that comes back.
+                assert client.send_goal(GOAL).accepted
+                client.put_payload(0.1)
+            time.sleep(0.5)
         finally:
             recorder.send_signal(signal.SIGTERM)
             out, err = recorder.communicate(timeout=30)
@@ -183,3 +194,6 @@ def test_record_command_stopped_by_sigterm_leaves_a_complete_file(tmp_path):
     assert {topic: count for topic, count in by_id.items() if count} == said["messages"]
     assert by_id["armscale/justina/joint_state"] == by_id["/justina/joint_states"] > 0
     assert len(messages) == sum(said["messages"].values())
+    goals = [decode(d, Goal, 7) for t, _, _, d in messages if t == "armscale/justina/goal"]
+    payloads = [decode(d, SimPayload, 7) for t, _, _, d in messages if t == "armscale/justina/sim/payload"]
+    assert [g.q for g in goals] == [GOAL] and [p.mass_kg for p in payloads] == [0.1]
