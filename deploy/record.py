@@ -149,7 +149,8 @@ class McapRecorder:
         self._writer.finish()
         self._stream.close()
         if self._error is not None:
-            raise RuntimeError(f"recording to {self.path} failed: {self._error}") from self._error
+            # As an OSError whatever it was (a full disk is one): the command says "cannot write FILE: ...".
+            raise OSError(f"recording stopped: {self._error}") from self._error
 
     def declare(self, session: zenoh.Session, stack: contextlib.ExitStack) -> None:
         """Subscribe to every key of the robot, and observe its goal and tare queries."""

@@ -89,6 +89,9 @@ def record(args: argparse.Namespace) -> int:
         raise _cli().UsageError(f"cannot write {args.file}: {e.strerror or e}") from e
     stats = recorder.stats
     raw = {topic: count for topic, count in stats.messages.items() if not topic.startswith("/")}
+    if not raw:
+        sys.stderr.write(f"armscale record: nothing came on armscale/{config.robot}/** "
+                         "(is the stack up, and is the robot name right?)\n")
     sys.stdout.write(f"recorded {stats.total} messages over {stats.duration_s:.1f} s to {args.file}\n")
     for topic, count in sorted(raw.items()):
         sys.stdout.write(f"  {topic:<40} {count}\n")

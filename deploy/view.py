@@ -42,8 +42,11 @@ class FoxgloveView:
         self.mirror = Ros2Mirror(profile, load_robot(profile))
         self.keys = Keys(profile.name)
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=f"armscale {profile.name}", host="127.0.0.1", port=port,
-                                            context=self.context)
+        try:
+            self.server = foxglove.start_server(name=f"armscale {profile.name}", host="127.0.0.1", port=port,
+                                                context=self.context)
+        except Exception as e:  # the SDK raises its own error types, a port in use among them
+            raise OSError(str(e)) from e
         self.port = self.server.port
         self.channels = {
             channel.topic: foxglove.Channel(
