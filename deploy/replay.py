@@ -23,8 +23,8 @@ from armscale.deploy.config import DeploymentConfig
 from armscale.deploy.demo import smoothed_positions
 from armscale.deploy.record import DEPLOYMENT_ATTACHMENT, METADATA_NAME, MSGPACK, TARE_ATTACHMENT
 from armscale.deploy.simulate import Trace, summarize
-from armscale.services.estimator.core import EstimatorConfig, MassEstimator
-from armscale.services.estimator.stream import SampleStream
+from armscale.services.estimator.core import EstimatorConfig
+from armscale.services.estimator.stream import SampleStream, profile_estimator
 from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.reporter.reporter import Reporter
 from armscale.shared.keys import Keys
@@ -137,10 +137,7 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     robot = load_robot(profile)
     estimator_config = deployment.estimator if method is None else EstimatorConfig.model_validate(
         {**deployment.estimator.model_dump(), "method": method})
-    estimator = MassEstimator(
-        robot, profile.smo_lambda, profile.smo_alpha, profile.grasp_point(), estimator_config,
-        1.0 / deployment.gateway.plant.sample_rate_hz, np.array(profile.grasp_pose),
-    )
+    estimator = profile_estimator(profile, robot, estimator_config, deployment.gateway.plant.sample_rate_hz)
     tare = recording.attachments.get(TARE_ATTACHMENT) if config is None else None
     if tare is not None:
         estimator.tare = TareCorrection(robot, TareData.model_validate(json.loads(tare)))

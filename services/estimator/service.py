@@ -13,12 +13,11 @@ import contextlib
 import time
 from pathlib import Path
 
-import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from armscale.services.estimator.core import ControlState, EstimatorConfig, EstimatorTick, MassEstimator
-from armscale.services.estimator.stream import SampleStream
+from armscale.services.estimator.core import ControlState, EstimatorConfig, EstimatorTick
+from armscale.services.estimator.stream import SampleStream, profile_estimator
 from armscale.services.estimator.tare import TareData
 from armscale.shared.heartbeat import HeartbeatPublisher
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
@@ -69,10 +68,7 @@ class EstimatorService:
         self.robot = robot
         self.log = context.log
         self.keys = context.keys
-        self.estimator = MassEstimator(
-            robot, profile.smo_lambda, profile.smo_alpha, profile.grasp_point(),
-            config, 1.0 / context.sample_rate_hz, np.array(profile.grasp_pose), servos=profile.servos,
-        )
+        self.estimator = profile_estimator(profile, robot, config, context.sample_rate_hz)
         self.inbox = Inbox(maxsize=64)
         self.rejects = RejectCounter(self.log)
         self.stream = SampleStream(self.estimator, self.log)

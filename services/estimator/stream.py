@@ -9,12 +9,26 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
+import numpy as np
+
+from armscale.services.estimator.config import EstimatorConfig
 from armscale.services.estimator.core import ControlState, EstimatorTick, MassEstimator
 from armscale.shared.joint_sample import JointSample
+from armscale.shared.profiles import RobotProfile
+from armscale.shared.robot_model import RobotModel
 from armscale.shared.schemas.joint_state import JointState
 
 RESET_GAP_SAMPLES = 25
 """Samples missed (100 ms at 250 Hz) after which the observers restart rather than integrate across."""
+
+
+def profile_estimator(profile: RobotProfile, robot: RobotModel, config: EstimatorConfig,
+                      sample_rate_hz: float) -> MassEstimator:
+    """The estimator of a robot profile as the service runs it (and a replay, so that the two cannot drift)."""
+    return MassEstimator(
+        robot, profile.smo_lambda, profile.smo_alpha, profile.grasp_point(), config, 1.0 / sample_rate_hz,
+        np.array(profile.grasp_pose), servos=profile.servos,
+    )
 
 
 class SampleStream:
