@@ -140,7 +140,8 @@ class Ros2Mirror:
         if isinstance(message, MassEstimate):
             return [(self.mass_estimate, ros2.mass_estimate(message.stamp, self.grasp_frame, message.reason,
                                                             message.mass_kg, message.std_kg, message.com_offset_m,
-                                                            message.com_std_m))]
+                                                            message.com_std_m, message.low_kg, message.high_kg))]
         assert isinstance(message, MassReport)
         return [(self.mass, ros2.mass_estimate(message.stamp, self.grasp_frame, message.state, message.mass_kg,
-                                               message.std_kg, message.com_offset_m, message.com_std_m))]
+                                               message.std_kg, message.com_offset_m, message.com_std_m,
+                                               message.low_kg, message.high_kg))]

@@ -34,6 +34,8 @@ float64 mass_low_kg           # mass_kg - 2 std_kg, kg (for plots)
 float64 mass_high_kg          # mass_kg + 2 std_kg, kg
 geometry_msgs/Point com_offset    # the object's centre of mass in the grasp frame, m
 geometry_msgs/Vector3 com_std     # standard deviation of each component, m
+float64 friction_low_kg       # lightest mass the servos' gearbox friction leaves possible, kg (NaN: no friction model)
+float64 friction_high_kg      # heaviest, kg (NaN: no friction model, or unbounded)
 """
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -84,7 +86,8 @@ def _or_nan(value: float | None) -> float:
 
 
 def mass_estimate(stamp_s: float, frame_id: str, status: str, mass_kg: float | None, std_kg: float | None,
-                  com_offset_m: Sequence[float] | None = None, com_std_m: Sequence[float] | None = None) -> bytes:
+                  com_offset_m: Sequence[float] | None = None, com_std_m: Sequence[float] | None = None,
+                  low_kg: float | None = None, high_kg: float | None = None) -> bytes:
     """``armscale_msgs/msg/MassEstimate`` in CDR; None becomes NaN."""
     mass, std = _or_nan(mass_kg), _or_nan(std_kg)
     com = [math.nan] * 3 if com_offset_m is None else [float(c) for c in com_offset_m]
@@ -93,6 +96,7 @@ def mass_estimate(stamp_s: float, frame_id: str, status: str, mass_kg: float | N
         header=_header(stamp_s, frame_id), status=status, mass_kg=mass, std_kg=std,
         mass_low_kg=mass - 2.0 * std, mass_high_kg=mass + 2.0 * std,
         com_offset=_Point(x=com[0], y=com[1], z=com[2]), com_std=_Vector3(x=com_std[0], y=com_std[1], z=com_std[2]),
+        friction_low_kg=_or_nan(low_kg), friction_high_kg=_or_nan(high_kg),
     )
     return bytes(TYPESTORE.serialize_cdr(message, MASS_ESTIMATE))
 

@@ -119,22 +119,21 @@ def test_ros2_mirrors_decode_into_the_msgpack_values(recorded):
 def test_replay_reproduces_the_live_estimates_and_is_deterministic(recorded):
     path, live = recorded
     recording = read_recording(path)
-    result = replay(recording)
-    # Sample for sample, the replay is the live estimator: the same numbers, bit for bit.
+    # Fed what the live estimator took (on a loaded machine it may skip samples), the replay is the live
+    # estimator: the same numbers, bit for bit.
+    as_live = replay(recording, as_live=True)
     live_by_seq = {e.seq: e.mass_kg for e in recording.live_estimates}
-    start = result.summary["replay_from_seq"]
-    compared = 0
-    for index, sample in enumerate(j for j in recording.joint_states if j.seq >= start):
-        if sample.seq in live_by_seq:
-            expected = live_by_seq[sample.seq]
-            got = result.trace.mass[index]
-            assert (math.isnan(got) and expected is None) or got == expected, sample.seq
-            compared += 1
-    assert compared > 0.9 * len(recording.live_estimates)
-    assert result.summary["replay_vs_live_pct"] == 0.0
-    # The live run's final mass: its last estimate, and what the reporter answered the demo's query with.
+    fed = [j for j in recording.joint_states if j.seq >= as_live.summary["replay_from_seq"] and j.seq in live_by_seq]
+    assert len(fed) == len(as_live.trace.mass) == len(recording.live_estimates)
+    for sample, got in zip(fed, as_live.trace.mass, strict=True):
+        expected = live_by_seq[sample.seq]
+        assert (math.isnan(got) and expected is None) or got == expected, (sample.seq, got, expected)
+    assert as_live.summary["replay_vs_live_pct"] == 0.0
+    # Every recorded sample: the live run's final mass, within 0.5% (its last estimate), and the reporter's
+    # answer to the demo's query within 2σ.
+    result = replay(recording)
     final = result.summary["live_estimated_mass_kg"]
-    assert abs(result.summary["estimated_mass_kg"] - final) <= 0.005 * final
+    assert abs(result.summary["estimated_mass_kg"] - final) <= 0.005 * final, result.summary
     assert abs(result.summary["report_mass_kg"] - live["estimated_mass_kg"]) <= 2 * live["std_kg"]
     assert result.summary["report_state"] == "settled"
     assert result.summary["true_mass_kg"] == MASS_KG
