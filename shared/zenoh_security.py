@@ -197,7 +197,7 @@ def size_caps(keys: Keys) -> dict[str, int]:
     """
     return {
         keys.joint_state: 1024,             # 7 joints, 120-character safe_reason: 322 B
-        keys.torque_command: 512,           # 116 B
+        keys.torque_command: 512,           # 215 B with q_desired
         keys.estimate_state: 512,           # 186 B
         keys.estimate_mass: 2048,           # 868 B with the CoM, its σ, bounds, 256-character tare and calibration
         keys.mass: 4096,                    # put and reply: 1059 B
