@@ -41,18 +41,22 @@ def test_a_foxglove_client_receives_live_joint_states_mass_and_the_urdf():
         finally:
             view.terminate()
             assert view.wait(timeout=10) == 0
-    joint_state = received["/justina/joint_states"]
-    assert len(joint_state.name) == 7 and len(joint_state.position) == 7 and len(joint_state.effort) == 7
-    assert joint_state.header.stamp.sec + joint_state.header.stamp.nanosec > 0
-    mass = received["/justina/mass"]
+    first, second = received["/justina/joint_states"]
+    assert len(first.name) == 7 and len(first.position) == 7 and len(first.effort) == 7
+    assert _seconds(second.header.stamp) > _seconds(first.header.stamp)  # live: the gateway's clock moves on
+    mass = received["/justina/mass"][0]
     assert mass.status in ("settled", "estimating", "moving", "no_object", "invalid")
     assert mass.header.frame_id == "left_arm_grip_center"
-    assert "<robot" in received["/robot_description"].data
-    assert {t.child_frame_id for t in received["/tf"].transforms} >= {"left_arm_link1", "left_arm_grip_center"}
+    assert "<robot" in received["/robot_description"][0].data
+    assert {t.child_frame_id for t in received["/tf"][0].transforms} >= {"left_arm_link1", "left_arm_grip_center"}
 
 
-def _receive(ws_port: int) -> dict[str, object]:
-    """The first message of every topic in TOPICS, decoded."""
+def _seconds(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def _receive(ws_port: int) -> dict[str, list]:
+    """The first two messages of every topic in TOPICS, decoded."""
     with connect(f"ws://127.0.0.1:{ws_port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
         assert json.loads(ws.recv(timeout=10))["op"] == "serverInfo"
         channels: dict[str, dict] = {}
@@ -67,11 +71,13 @@ def _receive(ws_port: int) -> dict[str, object]:
         for i, channel in subscriptions.items():
             assert (channel["encoding"], channel["schemaEncoding"]) == ("cdr", "ros2msg")
             decoders[i] = generate_dynamic(channel["schemaName"], channel["schema"])[channel["schemaName"]]
-        received: dict[str, object] = {}
-        while len(received) < len(TOPICS):
+        received: dict[str, list] = {topic: [] for topic in TOPICS}
+        while any(len(messages) < 2 for messages in received.values()):
             message = ws.recv(timeout=10)
             if isinstance(message, bytes):
                 opcode, subscription, _ = struct.unpack_from("<BIQ", message)
                 assert opcode == 1
-                received.setdefault(subscriptions[subscription]["topic"], decoders[subscription](message[13:]))
+                messages = received[subscriptions[subscription]["topic"]]
+                if len(messages) < 2:
+                    messages.append(decoders[subscription](message[13:]))
         return received
