@@ -44,8 +44,9 @@ def add_parsers(commands: argparse._SubParsersAction, client_options: ClientOpti
     replay.add_argument("--method", choices=METHODS, help="estimation method (default: the recorded deployment's)")
     replay.add_argument("--mass", type=float, metavar="KG", help="the true mass (default: the recorded one, if any)")
     replay.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML to weigh with instead")
-    replay.add_argument("--as-live", action="store_true",
-                        help="feed only the samples the live estimator answered (to reproduce what it said)")
+    replay.add_argument("--all-samples", action="store_true",
+                        help="feed every recorded sample, also those the live estimator skipped (default: only those "
+                        "it answered, which reproduces what it said)")
     replay.add_argument("--from-start", action="store_true",
                         help="feed every recorded sample (default: from the first the live estimator answered)")
     replay.add_argument("--plot", type=Path, metavar="FILE.png", help="write the figure to a PNG")
@@ -110,7 +111,7 @@ def replay(args: argparse.Namespace) -> int:
         raise _cli().UsageError(f"--mass must be in (0, 100] kg, got {args.mass}")
     config = None if args.config is None else _cli()._deployment(args)
     try:
-        result = replay(read_recording(args.file), config, args.method, args.mass, args.from_start, args.as_live)
+        result = replay(read_recording(args.file), config, args.method, args.mass, args.from_start, args.all_samples)
     except RecordingError as e:
         raise _cli().UsageError(str(e)) from e
     summary = result.summary

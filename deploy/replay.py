@@ -118,15 +118,15 @@ def deployment_of(recording: Recording, config: DeploymentConfig | None) -> Depl
 
 
 def replay(recording: Recording, config: DeploymentConfig | None = None, method: str | None = None,
-           true_mass_kg: float | None = None, from_start: bool = False, as_live: bool = False) -> ReplayResult:
+           true_mass_kg: float | None = None, from_start: bool = False, all_samples: bool = False) -> ReplayResult:
     """Run the estimator and reporter over ``recording``; ``true_mass_kg`` default: the recorded one, if any.
 
     The replay starts at the sample of the first live estimate recorded, where the live estimator is
-    known to have started (it may have come up after the recorder), unless ``from_start``; with the
-    recorded deployment and method it then reproduces the live estimates sample for sample, as long as
-    the live estimator took every sample. On a loaded machine it may not have (its inbox full, or a
-    sample late): ``as_live`` feeds only the samples it answered, to reproduce what it said; by default
-    every recorded sample goes in, which is what it should have said.
+    known to have started (it may have come up after the recorder), unless ``from_start``. It feeds the
+    samples the live estimator answered, so that with the recorded deployment and method it reproduces
+    the live estimates sample for sample; on a loaded machine the live estimator may have skipped some
+    (``live_skipped_samples``). ``all_samples`` feeds every recorded sample instead: what it should have
+    said. A recording with no live estimate is replayed whole.
     """
     deployment = deployment_of(recording, config)
     robot_name = recording.metadata["robot"]
@@ -150,7 +150,7 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     events: list[dict[str, object]] = []
     tick = None
     samples = recording.joint_states[_start_index(recording, from_start):]
-    if as_live:
+    if not all_samples and recording.live_estimates:
         answered = {e.seq for e in recording.live_estimates}
         samples = [s for s in samples if s.seq in answered]
     for message in samples:
@@ -182,6 +182,7 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     if tick is not None and tick.com_offset_m is not None and np.all(np.isfinite(tick.com_offset_m)):
         summary["com_offset_m"] = [round(float(c), 5) for c in tick.com_offset_m]
     summary["replay_from_seq"] = samples[0].seq
+    summary["replayed_samples"] = "all recorded" if all_samples or not recording.live_estimates else "as live"
     summary["live_skipped_samples"] = _skipped(recording, samples[0].seq)
     summary.update(_live(recording, samples, trace))
     return ReplayResult(summary, trace, true_mass_kg)
@@ -230,7 +231,7 @@ def replay_lines(summary: dict[str, object], plot: Path | None) -> str:
         f"  report state    {summary['report_state']}",
         f"  live run        {'n/a' if live is None else f'{live:.4f} kg'}"
         f" (replay at its sample: {'n/a' if offset is None else f'{offset:+.4f}%'}), {summary['samples']} samples "
-        f"replayed from seq {summary['replay_from_seq']}",
+        f"({summary['replayed_samples']}) replayed from seq {summary['replay_from_seq']}",
         f"  live skipped    {summary['live_skipped_samples']} recorded samples the live estimator answered nothing to",
     ]
     if plot is not None:

@@ -119,9 +119,9 @@ def test_ros2_mirrors_decode_into_the_msgpack_values(recorded):
 def test_replay_reproduces_the_live_estimates_and_is_deterministic(recorded):
     path, live = recorded
     recording = read_recording(path)
-    # Fed what the live estimator took (on a loaded machine it may skip samples), the replay is the live
-    # estimator: the same numbers, bit for bit.
-    as_live = replay(recording, as_live=True)
+    # Fed what the live estimator took (the default; on a loaded machine it may skip samples), the replay is
+    # the live estimator: the same numbers, bit for bit.
+    as_live = replay(recording)
     live_by_seq = {e.seq: e.mass_kg for e in recording.live_estimates}
     fed = [j for j in recording.joint_states if j.seq >= as_live.summary["replay_from_seq"] and j.seq in live_by_seq]
     assert len(fed) == len(as_live.trace.mass) == len(recording.live_estimates)
@@ -131,7 +131,7 @@ def test_replay_reproduces_the_live_estimates_and_is_deterministic(recorded):
     assert as_live.summary["replay_vs_live_pct"] == 0.0
     # Every recorded sample: the live run's final mass, within 0.5% (its last estimate), and the reporter's
     # answer to the demo's query within 2σ.
-    result = replay(recording)
+    result = replay(recording, all_samples=True)
     final = result.summary["live_estimated_mass_kg"]
     assert abs(result.summary["estimated_mass_kg"] - final) <= 0.005 * final, result.summary
     assert abs(result.summary["report_mass_kg"] - live["estimated_mass_kg"]) <= 2 * live["std_kg"]
