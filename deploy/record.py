@@ -46,7 +46,7 @@ from armscale.shared.schemas.event import PayloadEvent
 from armscale.shared.schemas.heartbeat import Heartbeat
 from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.report import MassReport
-from armscale.shared.schemas.requests import Goal, SimPayload
+from armscale.shared.schemas.requests import CurrentGoal, Goal, SimPayload
 from armscale.shared.schemas.tare import TareRequest
 
 MSGPACK = "msgpack"
@@ -57,10 +57,10 @@ TARE_ATTACHMENT = "tare.json"
 FAMILIES: dict[str, type[WireMessage]] = {
     "joint_state": JointState, "torque_command": TorqueCommand, "estimate/state": StateEstimate,
     "estimate/mass": MassEstimate, "mass": MassReport, "event": PayloadEvent, "goal": Goal,
-    "sim/payload": SimPayload, "tare": TareRequest,
+    "goal/current": CurrentGoal, "sim/payload": SimPayload, "tare": TareRequest,
 }
 """The message family of each key suffix (``heartbeat/<service>`` is Heartbeat)."""
-QUERIED = ("goal", "tare")
+QUERIED = ("goal", "tare", "sim/payload")
 """Keys whose requests come as queries, which no subscriber sees."""
 
 log = logging.getLogger("armscale.record")

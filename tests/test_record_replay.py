@@ -65,7 +65,8 @@ def test_every_channel_has_its_schema_and_count(recorded):
     prefix = "armscale/justina/"
     raw = {t.removeprefix(prefix) for t in by_topic if t.startswith(prefix)}
     assert {"joint_state", "torque_command", "estimate/state", "estimate/mass", "mass", "goal"} <= raw
-    assert {f"heartbeat/{s}" for s in ("gateway", "estimator", "controller", "reporter", "supervisor")} <= raw
+    assert {f"heartbeat/{s}" for s in ("gateway", "estimator", "controller", "reporter")} <= raw
+    assert any(t.startswith("heartbeat/supervisor/") for t in raw)  # the supervisor's carries its host
     for suffix in raw:
         channel = by_topic[prefix + suffix]
         schema = summary.schemas[channel.schema_id]
@@ -180,7 +181,7 @@ def test_record_command_stopped_by_sigterm_leaves_a_complete_file(tmp_path):
                 client = StackClient(session, "justina")
                 # A goal query: the recorder sees it, and the controller's answer is still the one that comes back.
                 assert client.send_goal(GOAL).accepted
-                client.put_payload(0.1)
+                client.send_payload(0.1)
             time.sleep(0.5)
         finally:
             recorder.send_signal(signal.SIGTERM)
