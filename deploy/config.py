@@ -20,6 +20,7 @@ from armscale.services.controller.service import ControllerServiceConfig
 from armscale.services.estimator.core import EstimatorConfig
 from armscale.services.estimator.service import EstimatorServiceConfig
 from armscale.services.reporter.reporter import ReporterConfig
+from armscale.services.ros2_bridge.config import Ros2BridgeConfig
 from armscale.shared.heartbeat import HeartbeatConfig
 from armscale.shared.profiles import DEFAULT_ROBOT
 from armscale.shared.realtime import RealtimeConfig
@@ -88,11 +89,17 @@ class DeploymentConfig(BaseModel):
         description="Real-time priority and CPU affinity per process ([realtime.gateway] priority = 80, cpus = [1]), "
         "used where the system permits, with one warning where not; a process not named runs as any other.",
     )
+    ros2: Ros2BridgeConfig = Field(
+        default_factory=Ros2BridgeConfig, description="The ROS 2 bridge; the supervisor runs it when enabled."
+    )
 
     @model_validator(mode="after")
     def _service_credentials(self) -> DeploymentConfig:
         """Credential paths with {service} name a file per service: each of this machine's must exist."""
-        identities = list(self.supervisor.services)
+        identities = list(self.supervisor.services) + (["ros2_bridge"] if self.ros2.enabled else [])
+        if self.ros2.enabled and self.supervisor.router_security is not None:
+            raise ValueError("ros2.enabled: the ROS 2 bridge has no grants in the hardened router's access control "
+                             "yet; run it on an open router")
         if identities and not self.supervisor.router_listen:
             identities.append("supervisor")  # it watches their heartbeats over a session of its own
         for service in identities:

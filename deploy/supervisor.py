@@ -62,16 +62,19 @@ from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
 #: service -> the Python arguments that run it, followed by ``--config FILE``. Tests may point entries at fakes.
 SERVICE_COMMANDS: dict[str, list[str]] = {
     service: ["-m", "armscale.deploy.process", service]
-    for service in ("gateway", "estimator", "controller", "reporter")
+    for service in ("gateway", "estimator", "controller", "reporter", "ros2_bridge")
 }
 
-#: The gateway first: it owns the arm and publishes what the others consume; the controller last, once
-#: something is listening to what it commands.
-START_ORDER: tuple[str, ...] = ("gateway", "estimator", "reporter", "controller")
+#: The gateway first: it owns the arm and publishes what the others consume; the controller once
+#: something is listening to what it commands; the ROS 2 bridge (when enabled) last, as it only relays.
+START_ORDER: tuple[str, ...] = ("gateway", "estimator", "reporter", "controller", "ros2_bridge")
 
 #: Stopped phase by phase; services in one phase are stopped together. The controller stops commanding
-#: first, and the gateway — which makes the arm safe on SIGTERM — is the last one down.
-STOP_PHASES: tuple[tuple[str, ...], ...] = (("controller",), ("reporter", "estimator"), ("gateway",))
+#: first (and the ROS 2 bridge, which relays goals to it), and the gateway — which makes the arm safe on
+#: SIGTERM — is the last one down.
+STOP_PHASES: tuple[tuple[str, ...], ...] = (
+    ("controller", "ros2_bridge"), ("reporter", "estimator"), ("gateway",),
+)
 
 #: Up this long, a service counts as healthy again: an exit with EXIT_CONFIG starts a new count.
 STABLE_AFTER_S = 30.0
@@ -156,7 +159,7 @@ class Supervisor:
         self.config_path = config_path
         self._sink = log_sink or _stderr_sink
         self._sink_lock = threading.Lock()
-        listed = set(config.supervisor.services)
+        listed = set(config.supervisor.services) | ({"ros2_bridge"} if config.ros2.enabled else set())
         self._children: dict[str, _Child] = {name: _Child(name) for name in START_ORDER if name in listed}
         # _lock guards the children table and is held around every poll()+signal pair, so a child is
         # never reaped by one thread while another signals its (possibly reused) pid.

@@ -141,8 +141,9 @@ class GatewayService:
             self.safety.activate(sample.stamp_s, tau_now=reading.started_with)
         self._judged_at = sample.stamp_s
         self.safety.published(sample.seq, sample.stamp_s)
-        publisher.put(encode(JointState(stamp=sample.stamp_s, seq=sample.seq, q=sample.q.tolist(),
-                                        tau=sample.tau_applied.tolist(), **self.safety.published_state())))
+        publisher.put(encode(JointState(stamp=sample.stamp_s, seq=sample.seq, wall_stamp=time.time(),
+                                        q=sample.q.tolist(), tau=sample.tau_applied.tolist(),
+                                        **self.safety.published_state())))
         if self.lockstep:
             self._take_commands(time.monotonic() + self.config.lockstep_timeout_s, stop, answering=sample.seq)
         else:

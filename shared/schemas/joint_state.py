@@ -18,6 +18,10 @@ class JointState(WireMessage):
     KEY = "joint_state"
     stamp: float = Field(ge=0, description="Monotonic sample time on the gateway's clock, s.")
     seq: int = Field(ge=0, description="Sample number since the gateway started, +1 per sample.")
+    wall_stamp: float | None = Field(
+        default=None, ge=0, description="The same instant on the gateway computer's wall clock, s since the UNIX "
+        "epoch, for outside consumers whose messages carry epoch time (ROS headers); null from older gateways.",
+    )
     q: list[float] = joint_field("Measured joint positions, rad.")
     tau: list[float] = joint_field(
         "Torque actually applied during the interval that ends at this sample (after clamping and "
