@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -19,11 +20,25 @@ from armscale.deploy.config import DeploymentConfig
 from armscale.services.estimator.core import METHODS
 from armscale.shared.profiles import DEFAULT_ROBOT, ProfileError, load_profile, shipped_robots
 from armscale.shared.robot_model import RobotModelError
+from armscale.shared.service import LOG_LEVEL_ENV
 from armscale.shared.servos import FRICTION_MODELS
+from armscale.shared.zenoh_session import DEFAULT_ENDPOINT
 
 EXIT_REJECTED = 1
 """The stack answered a request with no: a goal it rejected."""
 EXIT_BAD_INPUT = 2
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+CLIENT_CONNECT_S = 1.0
+"""How long a client command tries to reach the router before it says none is there, s."""
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("armscale")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
 
 
 class UsageError(Exception):
@@ -32,6 +47,9 @@ class UsageError(Exception):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="armscale", description="Feel the mass in a robot's gripper.")
+    parser.add_argument("--version", action="version", version=f"armscale {_version()}")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, type=str.upper, default=None,
+                        help="log level of this command and of the services it starts (default INFO)")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     sim = commands.add_parser(
         "simulate",
@@ -83,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     up.add_argument("--config", type=Path, metavar="FILE",
                     help="deployment TOML (default: the simulated arm on loopback)")
+    up.add_argument("--connect", metavar="ENDPOINT",
+                    help="run no router: join the Zenoh router at ENDPOINT (a ROS 2 rmw_zenohd, another machine's)")
     demo = commands.add_parser(
         "demo",
         help="start the whole stack in processes and weigh the object the way another subsystem would",
@@ -119,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, text in (("mass", "query the running stack's mass report once"),
                        ("watch", "print the running stack's mass reports as they come, until Ctrl-C")):
         client = commands.add_parser(name, help=text, description=text)
+        client.add_argument("--json", action="store_true", help="print each report as JSON (docs/interfaces.md)")
         _client_options(client)
     tare = commands.add_parser(
         "tare", help="weigh the empty gripper: record the arm's residual and subtract it from now on",
@@ -184,6 +205,8 @@ def _client_options(parser: argparse.ArgumentParser) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.log_level is not None:
+        os.environ[LOG_LEVEL_ENV] = args.log_level  # the services the supervisor starts inherit it
     commands = {"simulate": _simulate, "up": _up, "demo": _demo, "emulate": _emulate, "gateway": _gateway,
                 **recording_commands.HANDLERS}
     try:
@@ -228,7 +251,10 @@ def _simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"{_option_at_fault(args, e)}: {e}") from e
     except ValueError as e:
         raise UsageError(str(e)) from e
-    result = run(config)
+    from armscale.deploy.progress import Progress
+
+    with Progress() as progress:
+        result = run(config, progress)
     if args.plot is not None:
         from armscale.deploy.plot import plot_result
 
@@ -261,13 +287,31 @@ def _up(args: argparse.Namespace) -> int:
         config, _, _ = load_deployment(args.config)
     except ConfigError as e:
         raise UsageError(str(e)) from e
+    if args.connect is not None:
+        config = _external_router(config, args.connect)
     from armscale.shared.realtime import apply_realtime
 
     apply_realtime(config.realtime.get("supervisor"), configure_logging("supervisor"))
+    connect = "" if args.connect is None and config.zenoh.connect == [DEFAULT_ENDPOINT] else \
+        f" --connect {config.zenoh.connect[0]}"
     try:
-        return Supervisor(config, config_path=args.config).run_until_signal()
+        return Supervisor(config, config_path=args.config,
+                          ready_hint=f"try: armscale mass{connect}  (or armscale watch)").run_until_signal()
     except ZenohUnavailableError as e:
         raise UsageError(str(e)) from e
+
+
+def _external_router(config: DeploymentConfig, endpoint: str) -> DeploymentConfig:
+    """``config`` with no router of its own: every service (and the supervisor's beat) joins ``endpoint``."""
+    if config.supervisor.router_security is not None:
+        raise UsageError("--connect: a hardened deployment runs its own router (supervisor.router_security)")
+    data = config.model_dump()
+    data["supervisor"]["router_listen"] = []
+    data["zenoh"]["connect"] = [endpoint]
+    try:
+        return DeploymentConfig.model_validate(data)
+    except ValidationError as e:
+        raise UsageError(f"--connect: {e.errors()[0]['msg']}") from e
 
 
 def _deployment(args: argparse.Namespace) -> DeploymentConfig:
@@ -285,7 +329,7 @@ def _deployment(args: argparse.Namespace) -> DeploymentConfig:
 
 def _demo(args: argparse.Namespace) -> int:
     from armscale.deploy.client import StackUnavailableError
-    from armscale.deploy.demo import DemoOptions, run_demo
+    from armscale.deploy.demo import DemoOptions, on_a_port_of_its_own, run_demo
     from armscale.shared.zenoh_session import ZenohUnavailableError
 
     if not 0.0 <= args.mass <= 100.0 or not math.isfinite(args.mass):
@@ -294,6 +338,8 @@ def _demo(args: argparse.Namespace) -> int:
         raise UsageError(f"--plot must name a .png file, got {args.plot}")
     recording_commands.check_writable(args.record, ".mcap", "--record")
     config = _deployment(args)
+    if args.config is None:  # the embedded deployment's port is `armscale up`'s: the demo takes one of its own
+        config = on_a_port_of_its_own(config)
     try:
         summary = run_demo(config, DemoOptions(mass_kg=args.mass, gateway=args.gateway, actuators=args.actuators,
                                                plot=args.plot, live=sys.stderr.isatty(), tare_file=args.tare_file,
@@ -378,12 +424,14 @@ def _client_command(args: argparse.Namespace) -> int:
             raise UsageError(f"goal values must be finite, got {args.q}")
     if args.command in ("goal", "payload") and not 0.0 < args.timeout <= 600.0:
         raise UsageError(f"--timeout must be in (0, 600] s, got {args.timeout}")
-    settings = config.zenoh if args.connect is None else config.zenoh.model_copy(update={"connect": [args.connect]})
+    # A person waits for the answer: with no router there, say so within about a second, not Zenoh's 5 s.
+    quick = {"connect_timeout_s": min(config.zenoh.connect_timeout_s, CLIENT_CONNECT_S)}
+    settings = config.zenoh.model_copy(update=quick if args.connect is None else {**quick, "connect": [args.connect]})
     try:
         with open_session(settings) as session:
             client = StackClient(session, config.robot)
             if args.command == "mass":
-                sys.stdout.write(json.dumps(client.query_mass().model_dump()) + "\n")
+                sys.stdout.write(_report_line(client.query_mass(), args.json) + "\n")
             elif args.command == "goal":
                 result = client.send_goal(args.q, args.timeout)
                 if args.json:
@@ -411,7 +459,7 @@ def _client_command(args: argparse.Namespace) -> int:
                             report = decode(bytes(sample.payload.to_bytes()), MassReport)
                         except DecodeError:
                             continue
-                        sys.stdout.write(json.dumps(report.model_dump()) + "\n")
+                        sys.stdout.write(_report_line(report, args.json) + "\n")
                         sys.stdout.flush()
                 except (KeyboardInterrupt, BrokenPipeError):
                     return 0
@@ -420,6 +468,12 @@ def _client_command(args: argparse.Namespace) -> int:
     except ValidationError as e:
         raise UsageError(_describe(e)) from e
     return 0
+
+
+def _report_line(report: object, as_json: bool) -> str:
+    from armscale.shared.report_text import human_line
+
+    return json.dumps(report.model_dump()) if as_json else human_line(report)
 
 
 def _payload_changes(args: argparse.Namespace) -> list[tuple[float, float]]:

@@ -8,6 +8,7 @@ the true mass, writes a plot and stops the stack.
 from __future__ import annotations
 
 import math
+import socket
 import sys
 import threading
 import time
@@ -85,6 +86,18 @@ class _Recorder:
                     setattr(self, store, message)
 
         return callback
+
+
+def on_a_port_of_its_own(config: DeploymentConfig) -> DeploymentConfig:
+    """``config`` with its router and every session on a free loopback port, so a demo runs beside ``armscale up``
+    (which holds 7447) instead of fighting it for the port."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+    data = config.model_dump()
+    data["supervisor"]["router_listen"] = [endpoint]
+    data["zenoh"]["connect"] = [endpoint]
+    return DeploymentConfig.model_validate(data)
 
 
 def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object]:

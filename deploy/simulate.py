@@ -7,6 +7,7 @@ it. The same libraries run here as in the distributed services, so the two canno
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -131,20 +132,25 @@ def prepare(config: SimulationConfig) -> tuple[RobotProfile, RobotModel]:
     return profile, robot
 
 
-def run(config: SimulationConfig) -> SimulationResult:
+Progress = Callable[[str, float], object]
+"""Told now and then (every simulated second) what runs and how far it is, 0-1."""
+
+
+def run(config: SimulationConfig, progress: Progress | None = None) -> SimulationResult:
     """The experiment; with ``config.tare``, after a tare pass over the same poses with nothing held."""
     if not config.tare:
-        return _run(config, tare=None, record_tare=False)
+        return _run(config, tare=None, record_tare=False, progress=progress)
     empty = config.model_copy(update={"mass_kg": 0.0, "payload_changes": [], "tare": False})
-    tare = _run(empty, tare=None, record_tare=True).tare
-    result = _run(config, tare=tare, record_tare=False)
+    tare = _run(empty, tare=None, record_tare=True, progress=progress).tare
+    result = _run(config, tare=tare, record_tare=False, progress=progress)
     assert tare is not None
     result.summary.update(tare_samples=tare.samples, tare_rms_residual_nm=round(tare.rms_residual_nm, 5),
                           tare_rms_after_nm=round(tare.rms_after_nm, 6))
     return result
 
 
-def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> SimulationResult:
+def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool,
+         progress: Progress | None = None) -> SimulationResult:
     profile, robot = prepare(config)
     noise = {} if config.noise_counts is None else {"position_noise_counts": config.noise_counts}
     plant_config = profile_plant_config(profile, config.plant, seed=config.seed, **noise)
@@ -175,7 +181,10 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool) -> 
     trace = Trace()
     steps = round(config.duration_s / plant.dt)
     changes = sorted(config.payload_changes)
-    for _ in range(steps):
+    per_second = round(1.0 / plant.dt)
+    for step in range(steps):
+        if progress is not None and step % per_second == 0:
+            progress("tare pass (empty gripper)" if record_tare else "simulating", step / steps)
         while changes and sample.stamp_s >= changes[0][0]:
             plant.set_payload(payload.model_copy(update={"mass_kg": changes.pop(0)[1]}))
         q_d, v_d, _ = trajectory.sample(sample.stamp_s)

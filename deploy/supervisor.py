@@ -36,13 +36,13 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import re
 import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -55,9 +55,9 @@ from armscale.deploy.config import DeploymentConfig
 from armscale.shared.heartbeat import HeartbeatPublisher, HeartbeatTracker, LocalBeats, read_local_beats
 from armscale.shared.keys import Keys
 from armscale.shared.realtime import children_on_normal
-from armscale.shared.service import EXIT_CONFIG, EXIT_OK, StopFlag
+from armscale.shared.service import EXIT_CONFIG, EXIT_OK, RUN_ENV, StopFlag
 from armscale.shared.zenoh_security import open_router
-from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
+from armscale.shared.zenoh_session import ZenohSettings, ZenohUnavailableError, open_session, plain_zenoh_error
 
 #: service -> the Python arguments that run it, followed by ``--config FILE``. Tests may point entries at fakes.
 SERVICE_COMMANDS: dict[str, list[str]] = {
@@ -82,6 +82,8 @@ STABLE_AFTER_S = 30.0
 CONFIG_FAILURES_TO_GIVE_UP = 3
 #: Whole-shutdown budget for the children; the router close and joins fit in what is left of 5 s.
 STOP_BUDGET_S = 4.0
+#: How long to try a router that holds our port before calling the port taken by something else, s.
+JOIN_PROBE_S = 1.0
 #: After SIGKILL, how long to wait for the kernel to let us reap the child.
 KILL_WAIT_S = 0.3
 #: How often the monitor looks at the children; bounds restart latency on top of the backoff, and stall
@@ -116,12 +118,6 @@ def _describe_exit(code: int) -> str:
     return f"exited with code {code}"
 
 
-def _short_zenoh_error(error: BaseException) -> str:
-    """Zenoh errors carry Rust source locations and may span lines; the user needs one readable line."""
-    text = re.sub(r" at \S+\.rs:\d+\.?", "", str(error))
-    return " ".join(text.split())
-
-
 @dataclass
 class _Child:
     """One service slot; the Popen inside it changes at each restart."""
@@ -150,12 +146,17 @@ class Supervisor:
 
     ``log_sink`` receives every service output line, prefixed with ``[<service>] `` and ending in a
     newline; it is called from several reader threads, but never concurrently. Default: stderr.
+
+    ``ready_hint``: what to try next, logged with the "ready" line once every service has beaten.
     """
 
     def __init__(
-        self, config: DeploymentConfig, config_path: Path | None = None, log_sink: LogSink | None = None
+        self, config: DeploymentConfig, config_path: Path | None = None, log_sink: LogSink | None = None,
+        ready_hint: str = "",
     ) -> None:
         self.config = config
+        self._ready_hint = ready_hint
+        self._ready = False
         self.config_path = config_path
         self._sink = log_sink or _stderr_sink
         self._sink_lock = threading.Lock()
@@ -179,7 +180,8 @@ class Supervisor:
         self._last_check: float | None = None
         self._config_file: Path | None = None
         self._monitor: threading.Thread | None = None
-        self._env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        # A new run id: a controller of this run resumes its goals, never those of an earlier run on a shared router.
+        self._env = {**os.environ, "PYTHONUNBUFFERED": "1", RUN_ENV: uuid.uuid4().hex}
 
     # ----------------------------------------------------------------------------------------------
     # Public API
@@ -326,14 +328,45 @@ class Supervisor:
         try:
             self._router = open_router(listen, self.config.supervisor.router_security, self.config.robot)
         except ZenohUnavailableError as e:
+            reason = plain_zenoh_error(e.__cause__ or e)
+            if self.config.supervisor.router_security is None and self._join_router(listen):
+                return
             where = ", ".join(listen)
-            reason = _short_zenoh_error(e.__cause__ or e)
             raise RouterUnavailableError(
-                f"cannot start the Zenoh router on {where}: {reason} (is another `armscale up` or zenohd "
-                "running? change supervisor.router_listen, or empty it to use an external router)"
+                f"cannot start the Zenoh router on {where}: {reason}, and no Zenoh router answers there (another "
+                "program holds the port? change supervisor.router_listen, or `armscale up --connect ENDPOINT` to "
+                "join a router elsewhere)"
             ) from e
         hardened = " (mutual TLS, passwords, access control)" if self.config.supervisor.router_security else ""
         log.info("Zenoh router listening on %s%s", ", ".join(listen), hardened)
+
+    def _join_router(self, listen: list[str]) -> bool:
+        """Share the Zenoh router that holds our port (a ROS 2 ``rmw_zenohd``, another ``armscale up``), if one does.
+
+        True when one answers and runs no stack of this robot: the services then connect to it as to an external
+        router. Two stacks of one robot on one router would be two gateways on one arm, so that is refused.
+        A hardened deployment never shares: its router's access control is the point.
+        """
+        probe = ZenohSettings(mode="client", connect=listen, connect_timeout_s=JOIN_PROBE_S)
+        try:
+            session = open_session(probe)
+        except ZenohUnavailableError:
+            return False
+        with session:
+            routers = [str(zid) for zid in session.info.routers_zid()]
+            if not routers:
+                return False
+            alive = {str(reply.ok.key_expr).rsplit("/", 1)[-1]
+                     for reply in session.liveliness().get(self._keys.alive("*"), timeout=1.0) if reply.ok is not None}
+        where = ", ".join(listen)
+        if alive:
+            raise RouterUnavailableError(
+                f"the Zenoh router on {where} already serves robot {self.config.robot} ({', '.join(sorted(alive))} "
+                "up): stop that stack first, or run this one on a router of its own (supervisor.router_listen and "
+                "zenoh.connect on another port)"
+            )
+        log.info("a Zenoh router already listens on %s (id %s): sharing it", where, routers[0])
+        return True
 
     def _open_heartbeat(self) -> None:
         """Declare our own heartbeat: on our router, or over a link to the external one."""
@@ -343,7 +376,7 @@ class Supervisor:
                 session = self._link = open_session(self.config.zenoh.for_service("supervisor"))
             except ZenohUnavailableError as e:
                 raise HeartbeatLinkError(
-                    f"cannot publish the supervisor's heartbeat: {_short_zenoh_error(e)}"
+                    f"cannot publish the supervisor's heartbeat: {plain_zenoh_error(e)}"
                 ) from e
         self._heartbeat = HeartbeatPublisher(session, self._keys, "supervisor", self.config.heartbeat.period_s,
                                              watch_router=self._link is not None)
@@ -415,6 +448,7 @@ class Supervisor:
             try:
                 self._check_children()
                 self._beat()
+                self._announce_ready()
             except Exception:  # a bug here must not silently end all restarts
                 log.exception("monitor error")
 
@@ -427,6 +461,19 @@ class Supervisor:
         problems = ([f"restart storm: {', '.join(storms)}"] if storms else []) + (
             [f"gave up on {', '.join(given_up)}"] if given_up else [])
         self._heartbeat.beat("degraded" if problems else "ok", "; ".join(problems))
+
+    def _announce_ready(self) -> None:
+        """Once, when every service has sent its first heartbeat (models built, sessions open, loops running)."""
+        if self._ready or not self._children:
+            return
+        with self._lock:
+            pids = {name: child.process.pid for name, child in self._children.items() if child.process is not None}
+        beats = {name: self._tracker.latest(name) for name in self._children}
+        if len(pids) == len(self._children) and all(
+                seen is not None and seen.heartbeat.pid == pids[name] for name, seen in beats.items()):
+            self._ready = True
+            hint = f"; {self._ready_hint}" if self._ready_hint else ""
+            log.info("ready: %s up%s", ", ".join(self._children), hint)
 
     def _update_link(self, now: float) -> None:
         """Silence is only the services' fault while we were scheduled; the router's loss is only logged."""
@@ -617,7 +664,7 @@ class Supervisor:
         try:
             router.close()
         except Exception as e:  # closing is best effort: the process is going away
-            log.warning("closing the Zenoh router: %s", _short_zenoh_error(e))
+            log.warning("closing the Zenoh router: %s", plain_zenoh_error(e))
 
     def _remove_config_file(self) -> None:
         if self._config_file is not None:

@@ -31,9 +31,22 @@ if TYPE_CHECKING:
 EXIT_OK = 0
 EXIT_CONFIG = 2
 
+RUN_ENV = "ARMSCALE_RUN"
+"""Environment variable the supervisor sets for its services: an id of its run, new at every ``armscale up``."""
 
-def configure_logging(service: str, level: int = logging.INFO) -> logging.Logger:
-    """Every line carries the service name (the supervisor adds its own prefix on top)."""
+
+LOG_LEVEL_ENV = "ARMSCALE_LOG_LEVEL"
+"""Environment variable with the log level (DEBUG, INFO, WARNING, ERROR): ``armscale --log-level`` sets it, so
+the supervisor's services inherit it."""
+
+
+def configure_logging(service: str, level: int | str | None = None) -> logging.Logger:
+    """Every line carries the service name (the supervisor adds its own prefix on top).
+
+    ``level``: a ``logging`` level or its name; default LOG_LEVEL_ENV's, else INFO.
+    """
+    if level is None:
+        level = os.environ.get(LOG_LEVEL_ENV, "").upper() or logging.INFO
     logging.basicConfig(
         level=level, stream=sys.stderr, force=True,
         format=f"%(asctime)s.%(msecs)03d {service} %(levelname)s %(message)s", datefmt="%H:%M:%S",

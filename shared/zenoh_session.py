@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Literal
@@ -180,6 +181,12 @@ def zenoh_config(settings: ZenohSettings, extra: Mapping[str, object] | None = N
     return config
 
 
+def plain_zenoh_error(error: BaseException) -> str:
+    """Zenoh's errors carry Rust source locations and may span lines; a person needs one readable line."""
+    text = re.sub(r" at \S+\.rs:\d+\.?", "", str(error))
+    return " ".join(text.split())
+
+
 class ZenohUnavailableError(RuntimeError):
     """The Zenoh network could not be joined."""
 
@@ -195,7 +202,12 @@ def open_session(settings: ZenohSettings, extra: Mapping[str, object] | None = N
         return zenoh.open(zenoh_config(settings, extra))
     except Exception as e:  # zenoh raises its own ZError for every failure
         where = ", ".join(settings.connect or settings.listen) or "(no endpoint)"
+        if settings.mode == "client" and "Unable to connect" in str(e):
+            raise ZenohUnavailableError(
+                f"no Zenoh router answers at {where} (tried for {settings.connect_timeout_s:g} s): is `armscale up` "
+                "running, and is the endpoint right (--connect ENDPOINT, or the deployment's zenoh.connect)?"
+            ) from e
         raise ZenohUnavailableError(
-            f"cannot join Zenoh at {where} in {settings.mode} mode: {e} "
+            f"cannot join Zenoh at {where} in {settings.mode} mode: {plain_zenoh_error(e)} "
             "(is `armscale up` or the zenohd router running, and is the endpoint right?)"
         ) from e

@@ -6,6 +6,7 @@ One stack for the module, over loopback Zenoh with a lock-step sim gateway; the 
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -137,6 +138,18 @@ def test_armscale_goal_prints_the_rejection_and_exits_1_or_prints_accepted(stack
     assert as_json.returncode == 1, as_json
     assert '"accepted": false' in as_json.stdout
     _wait(lambda: stack.at(GRASP_POSE), MOVE_S, "at the accepted goal, the rejected ones ignored")
+
+
+def test_armscale_mass_prints_one_human_line_and_json_with_json(stack: Stack) -> None:
+    stack.client.wait_for(SERVICES, timeout_s=STARTUP_S)
+    human = _cli("mass", port=stack.port)
+    assert human.returncode == 0, human
+    (line,) = human.stdout.splitlines()
+    assert " kg" in line or line.startswith("no valid estimate"), line
+    assert not line.startswith("{")
+    report = json.loads(_cli("mass", "--json", port=stack.port).stdout)
+    assert report["robot"] == "justina" and report["state"] in ("settled", "estimating", "moving", "no_object",
+                                                                "invalid")
 
 
 def test_armscale_payload_prints_the_sim_gateways_answer_and_a_bad_request_is_rejected(stack: Stack) -> None:

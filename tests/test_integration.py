@@ -301,7 +301,8 @@ def test_service_exits_2_on_bad_config_or_no_zenoh(tmp_path, service):
     proc = subprocess.run([sys.executable, "-m", "armscale.deploy.process", service, "--config", str(unreachable)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
-    assert "cannot join Zenoh" in proc.stderr and "Traceback" not in proc.stderr
+    assert "no Zenoh router answers at" in proc.stderr and "Traceback" not in proc.stderr
+    assert ".rs:" not in proc.stderr, "no Zenoh source paths in what a person reads"
 
 
 def test_demo_on_the_emulated_dynamixel_bus_is_accurate_and_replays(tmp_path):

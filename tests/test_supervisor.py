@@ -230,6 +230,30 @@ def test_taken_router_port_is_a_clear_error_and_starts_nothing(fakes: Fakes) -> 
     assert fakes.pids() == {}
 
 
+def _external_router(port: int) -> zenoh.Session:
+    """A Zenoh router of someone else's on ``port`` (as ROS 2's rmw_zenohd would be)."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{port}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def test_a_router_already_on_the_port_is_shared_and_a_second_stack_of_the_robot_refused(fakes: Fakes) -> None:
+    fakes.behave("gateway", "zenoh")
+    port = free_port()
+    with _external_router(port) as router:
+        sup = sv.Supervisor(make_config(port, ["gateway"]), log_sink=lambda line: None)
+        with sup:
+            assert sup._router is None and sup._link is not None, "joined, with a link of its own for its beat"
+            assert wait_for(lambda: sup.is_running("gateway") and len(fakes.pids().get("gateway", [])) == 1, 20.0)
+            with router.liveliness().declare_token("armscale/justina/alive/gateway"):
+                second = sv.Supervisor(make_config(port, ["gateway"]), log_sink=lambda line: None)
+                with pytest.raises(sv.RouterUnavailableError, match="already serves robot justina"):
+                    second.start()
+            assert sup.is_running("gateway")
+
+
 DRIVER = textwrap.dedent(
     """
     import sys

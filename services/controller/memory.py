@@ -4,10 +4,11 @@ Nothing else in the stack keeps a goal: a client that put one may be long gone (
 exits once answered), and the controller's own memory dies with it. So the controller writes every
 goal it accepts to a file, and a new controller process resumes it.
 
-The file is named after the Zenoh router the session is linked to. A router's id is new each time it
-starts, so a controller restarted under the same running stack resumes the goal, while a stack started
-later (a new router) begins by holding the arm where it is: an arm must not set off, unasked, to where
-someone sent it in an earlier run. Without a router (peer mode) nothing is kept.
+The file is named after the Zenoh router the session is linked to and the supervisor's run (``RUN_ENV``).
+A router's id is new each time it starts, and so is a run, so a controller restarted under the same running
+stack resumes the goal, while a stack started later (a new router, or a new run on a shared router such as a
+ROS 2 ``rmw_zenohd`` that outlives it) begins by holding the arm where it is: an arm must not set off, unasked,
+to where someone sent it in an earlier run. Without a router (peer mode) nothing is kept.
 """
 
 from __future__ import annotations
@@ -28,9 +29,10 @@ class GoalMemory:
         self.path = path
 
     @classmethod
-    def of_router(cls, folder: Path, robot: str, session: zenoh.Session) -> GoalMemory:
+    def of_router(cls, folder: Path, robot: str, session: zenoh.Session, run: str | None = None) -> GoalMemory:
         routers = [str(zid) for zid in session.info.routers_zid()]
-        return cls(folder / f"{robot}-{routers[0]}.goal" if routers else None)
+        suffix = f"-{run}" if run else ""
+        return cls(folder / f"{robot}-{routers[0]}{suffix}.goal" if routers else None)
 
     def load(self, n_joints: int) -> Goal | None:
         """The stored goal; None when there is none, or it is unreadable (then the arm holds, as on a fresh start)."""

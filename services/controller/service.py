@@ -35,7 +35,7 @@ from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, en
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.estimate import StateEstimate
 from armscale.shared.schemas.requests import CurrentGoal, Goal, GoalResult
-from armscale.shared.service import EXIT_OK, Inbox, ServiceContext, StopFlag
+from armscale.shared.service import EXIT_OK, RUN_ENV, Inbox, ServiceContext, StopFlag
 
 SERVICE = "controller"
 RESUME_GAP_SAMPLES = 25
@@ -116,7 +116,8 @@ class ControllerService:
                 self.context.heartbeat_publisher(SERVICE)
             )
             try:
-                self._resume_goal(GoalMemory.of_router(self.config.goal_dir, keys.robot, session))
+                self._resume_goal(GoalMemory.of_router(self.config.goal_dir, keys.robot, session,
+                                                       os.environ.get(RUN_ENV)))
                 self._loop(stop, publisher, goals, requests, current_queries, heartbeat)
             finally:
                 self.log.info("stopping: %d torque clamps, %d resumes, %d rejected", self.controller.clamp_count,

@@ -1,0 +1,65 @@
+"""The ``armscale`` command for people: version, log level, one plain line when no stack is there, human reports."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from stack_helpers import free_port
+
+from armscale.deploy.config import DeploymentConfig
+from armscale.deploy.demo import on_a_port_of_its_own
+from armscale.shared.report_text import human_line
+from armscale.shared.schemas.report import MassReport
+
+ARMSCALE = Path(sys.executable).parent / "armscale"
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([str(ARMSCALE), *args], capture_output=True, text=True, timeout=60)
+
+
+def test_version_and_a_bad_log_level() -> None:
+    version = _run("--version")
+    assert version.returncode == 0 and version.stdout.startswith("armscale 0."), version
+    bad = _run("--log-level", "loud", "mass")
+    assert bad.returncode == 2 and "--log-level" in bad.stderr
+
+
+@pytest.mark.parametrize("command", ["mass", "watch"])
+def test_with_no_stack_a_client_fails_fast_with_one_plain_line(command: str) -> None:
+    started = time.monotonic()
+    proc = _run(command, "--connect", f"tcp/127.0.0.1:{free_port()}")
+    took = time.monotonic() - started
+    assert proc.returncode == 2
+    (line,) = proc.stderr.splitlines()
+    assert line.startswith(f"armscale {command}: no Zenoh router answers at tcp/127.0.0.1:") and "armscale up" in line
+    assert ".rs" not in line and "Traceback" not in line
+    assert took < 5.0, f"{took:.1f} s: the router is given 1 s, the rest is Python's start"
+
+
+def _report(**fields: object) -> MassReport:
+    base = dict(robot="justina", stamp=1.0, state="settled", mass_kg=0.2514, std_kg=0.0021, from_settled=False,
+                settled_stamp=1.0, estimate_reason="still", catalog_match="full can", catalog_probability=0.981)
+    return MassReport(**{**base, **fields})
+
+
+def test_the_human_line_rounds_to_the_gram_and_explains_the_state() -> None:
+    assert human_line(_report()) == "0.251 kg ± 0.002 · settled · full can (p 0.98)"
+    empty = _report(state="no_object", mass_kg=0.0012, catalog_match=None, catalog_probability=None)
+    assert human_line(empty) == "0.001 kg ± 0.002 · empty gripper"
+    moving = _report(state="moving", from_settled=True)
+    assert "arm moving, last settled value" in human_line(moving)
+    invalid = _report(state="invalid", mass_kg=None, std_kg=None, estimate_reason="ill_conditioned",
+                      catalog_match=None, catalog_probability=None)
+    assert human_line(invalid) == ("no valid estimate: cannot weigh at this pose (the object's weight hardly loads "
+                                   "the joints)")
+
+
+def test_the_demo_takes_a_port_of_its_own() -> None:
+    config = on_a_port_of_its_own(DeploymentConfig())
+    (endpoint,) = config.supervisor.router_listen
+    assert endpoint != "tcp/127.0.0.1:7447" and config.zenoh.connect == [endpoint]
