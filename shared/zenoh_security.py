@@ -196,7 +196,7 @@ def size_caps(keys: Keys) -> dict[str, int]:
     joints (tests/test_secure.py measures each); the sizes below are those of Justina's 7 joints.
     """
     return {
-        keys.joint_state: 1024,             # 7 joints, 120-character safe_reason: 322 B
+        keys.joint_state: 1024,             # 7 joints, 120-character safe_reason, wall_stamp: 342 B
         keys.torque_command: 512,           # 215 B with q_desired
         keys.estimate_state: 512,           # 186 B
         keys.estimate_mass: 2048,           # 868 B with the CoM, its σ, bounds, 256-character tare and calibration

@@ -414,8 +414,8 @@ def _largest_legitimate_messages(joints: int) -> dict[str, list[WireMessage]]:
     values = [-123.456789012345] * joints  # float64 on the wire, whatever the value
     big = 2**62
     return {
-        KEYS.joint_state: [JointState(stamp=1e9, seq=big, q=values, tau=values, safe_state="torque_off",
-                                      safe_reason="x" * 120)],
+        KEYS.joint_state: [JointState(stamp=1e9, seq=big, wall_stamp=4e9 + 0.123456789, q=values, tau=values,
+                                      safe_state="torque_off", safe_reason="x" * 120)],
         KEYS.torque_command: [TorqueCommand(answers_stamp=1e9, answers_seq=big, tau=values, payload_mass_kg=100.0,
                                             q_desired=values)],
         KEYS.estimate_state: [StateEstimate(stamp=1e9, seq=big, q=values, dq=values, payload_mass_kg=99.5)],
