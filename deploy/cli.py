@@ -125,6 +125,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every key of the run to an MCAP file")
     demo.add_argument("--json", action="store_true", help="print the summary as JSON on the last line")
     recording_commands.add_parsers(commands, _client_options)
+    router = commands.add_parser(
+        "router-config", help="print the deployment's Zenoh router as a zenohd JSON5 config",
+        description="Print the router `armscale up` runs (hardened config included) as JSON5 for `zenohd -c FILE`, "
+        "so that an external router can replace the built-in one (then empty supervisor.router_listen).",
+    )
+    router.add_argument("--config", type=Path, metavar="FILE", help="deployment TOML (default: embedded)")
+    router.add_argument("--robot", default=None, help="robot key segment (default: the deployment's, justina)")
     gateway = commands.add_parser(
         "gateway", help="run a gateway process on its own (the supervisor normally starts it)",
         description="Run the Dynamixel gateway: PING and check the motors, current mode, Bus Watchdog, torque on "
@@ -208,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.log_level is not None:
         os.environ[LOG_LEVEL_ENV] = args.log_level  # the services the supervisor starts inherit it
     commands = {"simulate": _simulate, "up": _up, "demo": _demo, "emulate": _emulate, "gateway": _gateway,
-                **recording_commands.HANDLERS}
+                "router-config": _router_config, **recording_commands.HANDLERS}
     try:
         return commands.get(args.command, _client_command)(args)
     except UsageError as e:
@@ -350,6 +357,13 @@ def _demo(args: argparse.Namespace) -> int:
                      + (f"  recording       {args.record}\n" if args.record else ""))
     if args.json:
         sys.stdout.write(json.dumps(summary) + "\n")
+    return 0
+
+
+def _router_config(args: argparse.Namespace) -> int:
+    from armscale.deploy.router_config import router_config_json5
+
+    sys.stdout.write(router_config_json5(_deployment(args)))
     return 0
 
 

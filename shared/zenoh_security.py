@@ -234,9 +234,14 @@ def router_entries(security: RouterSecurity, robot: str) -> dict[str, object]:
     }
 
 
+def router_settings(listen: list[str], security: RouterSecurity | None,
+                    robot: str) -> tuple[ZenohSettings, dict[str, object] | None]:
+    """The settings and extra entries of the router on ``listen`` (hardened with ``security``), for open_session."""
+    if security is None:
+        return ZenohSettings(mode="router", connect=[], listen=listen), None
+    return ZenohSettings(mode="router", connect=[], listen=listen, tls=security.tls), router_entries(security, robot)
+
+
 def open_router(listen: list[str], security: RouterSecurity | None, robot: str) -> zenoh.Session:
     """A Zenoh router on ``listen``; hardened when ``security`` is given (then every endpoint is tls/)."""
-    if security is None:
-        return open_session(ZenohSettings(mode="router", connect=[], listen=listen))
-    settings = ZenohSettings(mode="router", connect=[], listen=listen, tls=security.tls)
-    return open_session(settings, router_entries(security, robot))
+    return open_session(*router_settings(listen, security, robot))

@@ -11,6 +11,7 @@ import contextlib
 import json
 import os
 import subprocess
+import sys
 import threading
 import time
 import tomllib
@@ -37,7 +38,7 @@ from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.report import MassReport
 from armscale.shared.schemas.requests import CurrentGoal, Goal, SimPayload, SimPayloadResult
 from armscale.shared.schemas.tare import TareRequest, TareResult
-from armscale.shared.zenoh_security import RouterSecurity, open_router, size_caps
+from armscale.shared.zenoh_security import RouterSecurity, open_router, router_entries, size_caps
 from armscale.shared.zenoh_session import UserPasswordSettings, ZenohSettings, ZenohUnavailableError, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -587,3 +588,26 @@ def _report_when(client: StackClient, done: Callable[[MassReport], bool], timeou
             return last
         time.sleep(0.25)
     raise AssertionError(f"no report satisfied the condition within {timeout_s} s; last: {last}")
+
+
+def test_router_config_is_the_hardened_router_for_zenohd(repo_with_secrets: Path) -> None:
+    """`armscale router-config` prints a JSON5 file Zenoh loads, with the very access control the supervisor opens."""
+    armscale = Path(sys.executable).parent / "armscale"
+    printed = subprocess.run([str(armscale), "router-config", "--config", str(SECURE_DIR / "main.toml")],
+                             capture_output=True, text=True, timeout=60, check=True).stdout
+    loaded = zenoh.Config.from_json5(printed)
+    entries = json.loads(str(loaded))
+    main = load_config(SECURE_DIR / "main.toml")
+    assert main.supervisor.router_security is not None
+    expected = router_entries(main.supervisor.router_security, "justina")
+    assert entries["access_control"]["enabled"] and entries["access_control"]["default_permission"] == "deny"
+    assert entries["access_control"]["rules"] == expected["access_control"]["rules"]
+    subjects = expected["access_control"]["subjects"]
+    assert [{key: got[key] for key in want} for got, want in zip(entries["access_control"]["subjects"], subjects,
+                                                                 strict=True)] == subjects
+    assert len(entries["low_pass_filter"]) == len(expected["low_pass_filter"])
+    assert entries["transport"]["link"]["tls"]["enable_mtls"] is True
+    assert entries["mode"] == "router" and entries["listen"]["endpoints"] == ["tls/192.168.1.10:7447"]
+    # It runs as a router, as zenohd would run it (on loopback here).
+    loaded.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{free_port()}"]))
+    zenoh.open(loaded).close()
