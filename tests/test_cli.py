@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
+import io
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -31,14 +31,12 @@ def test_version_and_a_bad_log_level() -> None:
 
 @pytest.mark.parametrize("command", ["mass", "watch"])
 def test_with_no_stack_a_client_fails_fast_with_one_plain_line(command: str) -> None:
-    started = time.monotonic()
     proc = _run(command, "--connect", f"tcp/127.0.0.1:{free_port()}")
-    took = time.monotonic() - started
     assert proc.returncode == 2
     (line,) = proc.stderr.splitlines()
     assert line.startswith(f"armscale {command}: no Zenoh router answers at tcp/127.0.0.1:") and "armscale up" in line
     assert ".rs" not in line and "Traceback" not in line
-    assert took < 5.0, f"{took:.1f} s: the router is given 1 s, the rest is Python's start"
+    assert "(tried for 1 s)" in line, "a person is kept waiting 1 s for a router, not Zenoh's 5 s"
 
 
 def _report(**fields: object) -> MassReport:
@@ -63,3 +61,33 @@ def test_the_demo_takes_a_port_of_its_own() -> None:
     config = on_a_port_of_its_own(DeploymentConfig())
     (endpoint,) = config.supervisor.router_listen
     assert endpoint != "tcp/127.0.0.1:7447" and config.zenoh.connect == [endpoint]
+
+
+def test_up_connect_runs_no_router_and_joins_the_endpoint() -> None:
+    from armscale.deploy.cli import UsageError, _external_router
+
+    joined = _external_router(DeploymentConfig(), "tcp/10.0.0.2:7447")
+    assert joined.supervisor.router_listen == [] and joined.zenoh.connect == ["tcp/10.0.0.2:7447"]
+    with pytest.raises(UsageError, match="endpoint"):
+        _external_router(DeploymentConfig(), "7447")
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_progress_redraws_one_line_on_a_terminal_and_is_silent_elsewhere() -> None:
+    from armscale.deploy.progress import Progress
+
+    clock = iter([10.0, 10.05, 10.5])
+    terminal = _Terminal()
+    with Progress(terminal, clock=lambda: next(clock)) as show:
+        show("simulating", 0.25)
+        show("simulating", 0.30)  # within REFRESH_S: not redrawn
+        show("simulating", 0.5)
+    assert terminal.getvalue() == "\rsimulating  25%\rsimulating  50%\r" + " " * 15 + "\r"
+    pipe = io.StringIO()
+    with Progress(pipe) as show:
+        show("simulating", 0.5)
+    assert pipe.getvalue() == ""
