@@ -11,6 +11,8 @@ _INVALID_BECAUSE = {
     "uncertain": "too uncertain to report",
     "speed_gate": "arm too fast to weigh",
     "theta_threshold": "pose too close to singular for the paper's formula",
+    "friction_band": "the servos' gearbox friction hides it",
+    "friction_mismatch": "no mass explains the torques (are the servos the deployment's?)",
 }
 
 _STATE_TEXT = {
@@ -23,8 +25,9 @@ _STATE_TEXT = {
 
 def explain_state(report: MassReport) -> str:
     """What ``state`` (and, when invalid, ``estimate_reason``) means, in words."""
-    if report.state == "invalid":
-        return "no valid estimate: " + _INVALID_BECAUSE.get(report.estimate_reason, report.estimate_reason)
+    if report.state in ("invalid", "uncertain"):
+        because = _INVALID_BECAUSE.get(report.estimate_reason, report.estimate_reason)
+        return ("no valid estimate: " if report.state == "invalid" else "uncertain: ") + because
     text = _STATE_TEXT[report.state]
     if report.state == "moving" and report.from_settled:
         text += ", last settled value"
@@ -39,6 +42,9 @@ def human_line(report: MassReport) -> str:
     if report.mass_kg is not None:
         sigma = "" if report.std_kg is None else f" ± {report.std_kg:.3f}"
         parts.append(f"{report.mass_kg:.3f} kg{sigma}")
+    elif report.low_kg is not None:
+        parts.append(f"{report.low_kg:.3f} kg or more" if report.high_kg is None
+                     else f"between {report.low_kg:.3f} and {report.high_kg:.3f} kg")
     elif report.last_settled_kg is not None:
         parts.append(f"last settled {report.last_settled_kg:.3f} kg")
     parts.append(explain_state(report))

@@ -55,6 +55,9 @@ def test_the_human_line_rounds_to_the_gram_and_explains_the_state() -> None:
                       catalog_match=None, catalog_probability=None)
     assert human_line(invalid) == ("no valid estimate: cannot weigh at this pose (the object's weight hardly loads "
                                    "the joints)")
+    hidden = invalid.model_copy(update={"state": "uncertain", "estimate_reason": "friction_band", "low_kg": 0.2,
+                                        "high_kg": 0.3204})
+    assert human_line(hidden) == "between 0.200 and 0.320 kg · uncertain: the servos' gearbox friction hides it"
 
 
 def test_the_demo_takes_a_port_of_its_own() -> None:

@@ -149,7 +149,7 @@ def test_armscale_mass_prints_one_human_line_and_json_with_json(stack: Stack) ->
     assert not line.startswith("{")
     report = json.loads(_cli("mass", "--json", port=stack.port).stdout)
     assert report["robot"] == "justina" and report["state"] in ("settled", "estimating", "moving", "no_object",
-                                                                "invalid")
+                                                                "uncertain", "invalid")
 
 
 def test_armscale_payload_prints_the_sim_gateways_answer_and_a_bad_request_is_rejected(stack: Stack) -> None:

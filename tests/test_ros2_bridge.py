@@ -175,7 +175,7 @@ def test_heartbeats_and_the_mass_report_are_on_diagnostics(ros_stack) -> None:
                30.0, "mass and gateway statuses")
     report = _statuses(received, "armscale/justina/mass")[-1]
     values = {kv.key: kv.value for kv in report.values}
-    assert values["state"] in ("settled", "estimating", "moving", "no_object", "invalid")
+    assert values["state"] in ("settled", "estimating", "moving", "no_object", "uncertain", "invalid")
     assert report.hardware_id == "justina"
     gateway = _statuses(received, "armscale/justina/gateway")[-1]
     assert gateway.level in (0, 1) and int({kv.key: kv.value for kv in gateway.values}["pid"]) > 1

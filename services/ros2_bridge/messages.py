@@ -35,7 +35,7 @@ _KeyValue = _T["diagnostic_msgs/msg/KeyValue"]
 OK, WARN, ERROR, STALE = 0, 1, 2, 3
 """diagnostic_msgs/DiagnosticStatus levels."""
 
-REPORT_LEVEL = {"settled": OK, "no_object": OK, "estimating": OK, "moving": OK, "invalid": WARN}
+REPORT_LEVEL = {"settled": OK, "no_object": OK, "estimating": OK, "moving": OK, "uncertain": WARN, "invalid": WARN}
 HEALTH_LEVEL = {"ok": OK, "stopping": OK, "degraded": WARN, "safe_state": WARN, "error": ERROR}
 
 
@@ -76,6 +76,7 @@ def report_status(report: MassReport) -> object:
     fields = {
         "state": report.state, "mass_kg": report.mass_kg, "std_kg": report.std_kg, "from_settled": report.from_settled,
         "last_settled_kg": report.last_settled_kg, "stale": report.stale, "estimate_reason": report.estimate_reason,
+        "low_kg": report.low_kg, "high_kg": report.high_kg,
         "catalog_match": report.catalog_match, "catalog_probability": report.catalog_probability,
     }
     return _Status(level=REPORT_LEVEL[report.state], name=f"armscale/{report.robot}/mass", message=human_line(report),
