@@ -25,7 +25,6 @@ from armscale.services.controller.service import ControllerService
 from armscale.services.estimator.friction_band import friction_servos
 from armscale.services.estimator.service import EstimatorService
 from armscale.services.reporter.service import ReporterService
-from armscale.services.ros2_bridge.service import Ros2BridgeService
 from armscale.shared.heartbeat import LocalBeats
 from armscale.shared.keys import Keys
 from armscale.shared.profiles import ProfileError, RobotProfile, load_profile, load_robot
@@ -45,12 +44,19 @@ def _gateway(context: ServiceContext, config: DeploymentConfig) -> Service:
     return GatewayService(context, gateway, hardware)
 
 
+def _ros2_bridge(context: ServiceContext, config: DeploymentConfig) -> Service:
+    # Imported here: rosbags builds its type store on import (0.3 s), which the other services need not pay.
+    from armscale.services.ros2_bridge.service import Ros2BridgeService
+
+    return Ros2BridgeService(context, config.ros2)
+
+
 BUILDERS: dict[str, Callable[[ServiceContext, DeploymentConfig], Service]] = {
     "gateway": _gateway,
     "estimator": lambda context, config: EstimatorService(context, config.estimator, config.estimator_service),
     "controller": lambda context, config: ControllerService(context, config.controller),
     "reporter": lambda context, config: ReporterService(context, config.reporter),
-    "ros2_bridge": lambda context, config: Ros2BridgeService(context, config.ros2),
+    "ros2_bridge": _ros2_bridge,
 }
 """Each service with the section of the deployment it is built from."""
 
