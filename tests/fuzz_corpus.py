@@ -81,6 +81,13 @@ TARGETS: tuple[Target, ...] = (
 UNDECODED_QUERYABLES = ("mass", "goal/current")
 """Queryables that answer whatever the query's payload is (the reporter's ``mass``, the controller's current goal)."""
 
+BRIDGE_ONLY = ("mass", "heartbeat/*")
+"""Also decoded by the ROS 2 bridge, with schemas fuzzed here all the same (MassReport, Heartbeat); the live stack
+below runs without the bridge, which is off by default."""
+
+ROS_SUBSCRIPTIONS = 1
+"""ROS 2 topics a service subscribes (the bridge's goal, CDR): fuzzed by tests/test_ros2_bridge.py."""
+
 CLIENT_SCHEMAS: tuple[type[WireMessage], ...] = (
     MassReport, PayloadEvent, TareResult, GoalResult, SimPayloadResult, CurrentGoal,
 )
@@ -96,8 +103,8 @@ def _joints(n: int) -> list[float]:
 def template(schema: type[WireMessage], n: int = N_JOINTS) -> dict[str, Any]:
     """A valid message of ``schema`` with every optional field set (so each field's type shows)."""
     builders: dict[type[WireMessage], Any] = {
-        JointState: lambda: JointState(stamp=1.5, seq=3, q=_joints(n), tau=_joints(n), safe_state="hold",
-                                       safe_reason="watchdog: no valid command for 50 ms"),
+        JointState: lambda: JointState(stamp=1.5, seq=3, wall_stamp=1.7e9, q=_joints(n), tau=_joints(n),
+                                       safe_state="hold", safe_reason="watchdog: no valid command for 50 ms"),
         TorqueCommand: lambda: TorqueCommand(answers_stamp=1.5, answers_seq=3, tau=_joints(n), payload_mass_kg=0.25,
                                              q_desired=_joints(n)),
         StateEstimate: lambda: StateEstimate(stamp=1.5, seq=3, q=_joints(n), dq=_joints(n), payload_mass_kg=0.25),

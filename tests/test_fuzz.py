@@ -21,7 +21,9 @@ import pytest
 import zenoh
 from fuzz_corpus import (
     ALL_SCHEMAS,
+    BRIDGE_ONLY,
     N_JOINTS,
+    ROS_SUBSCRIPTIONS,
     TARGETS,
     UNDECODED_QUERYABLES,
     Category,
@@ -115,6 +117,7 @@ def test_any_bytes_give_a_valid_message_or_decode_error(schema, data):
 
 # -- every key a service decodes has a corpus -----------------------------------------------------
 
+_ROS_DECLARE = re.compile(r"declare_subscriber\(\s*topic_key\(")
 _DECLARE = re.compile(r"declare_(?:subscriber|queryable)\(\s*keys\.(\w+)(?:\(\s*\"([\w*]+)\"\s*\))?")
 
 
@@ -122,15 +125,19 @@ def test_the_corpus_covers_every_key_a_service_decodes():
     """A subscriber or queryable added to a service without a corpus entry fails here."""
     keys = Keys("robot")
     found: set[str] = set()
+    ros_topics = 0
     for path in sorted(path for package in (armscale.gateway, armscale.services)
                        for folder in package.__path__ for path in Path(folder).rglob("*.py")):
         source = path.read_text()
         sites = _DECLARE.findall(source)
-        assert len(sites) == source.count("declare_subscriber(") + source.count("declare_queryable("), path
+        ros_topics += len(_ROS_DECLARE.findall(source))
+        assert len(sites) + len(_ROS_DECLARE.findall(source)) == \
+            source.count("declare_subscriber(") + source.count("declare_queryable("), path
         for attribute, argument in sites:
             key = getattr(keys, attribute)(argument) if argument else getattr(keys, attribute)
             found.add(key.removeprefix(keys.prefix + "/"))
-    assert found == {t.suffix for t in TARGETS} | set(UNDECODED_QUERYABLES)
+    assert found == {t.suffix for t in TARGETS} | set(UNDECODED_QUERYABLES) | set(BRIDGE_ONLY)
+    assert ros_topics == ROS_SUBSCRIPTIONS
 
 
 # -- a live stack ---------------------------------------------------------------------------------

@@ -15,6 +15,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rosbags.typesys import Stores, get_typestore
 from stack_helpers import GRASP_POSE, free_port, plain_session, stack_config, wait_until
 
@@ -88,6 +90,17 @@ def test_a_goal_is_named_joints_in_any_order_or_one_position_per_joint() -> None
             messages.goal_positions(cdr(names, positions), JOINTS)
     with pytest.raises(messages.GoalMessageError, match="CDR"):
         messages.goal_positions(b"\x00\x01\x00\x00\x05", JOINTS)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=256))
+def test_any_bytes_on_the_goal_topic_give_positions_or_one_clear_error(data: bytes) -> None:
+    try:
+        q = messages.goal_positions(data, JOINTS)
+    except messages.GoalMessageError as e:
+        assert str(e)
+    else:
+        assert len(q) == len(JOINTS)
 
 
 def test_the_payload_is_the_reports_mass_and_com_with_zero_inertia() -> None:

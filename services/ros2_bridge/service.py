@@ -99,8 +99,10 @@ class Ros2BridgeService:
                 node.endpoint_token(4, "MS", goal_topic, messages.JOINT_STATE, config.depth)))
             declared.enter_context(session.declare_subscriber(
                 topic_key(config.domain_id, goal_topic, messages.JOINT_STATE), self.inbox.callback(ROS_GOAL)))
-            for key in (keys.joint_state, keys.mass, keys.heartbeat("*")):
-                declared.enter_context(session.declare_subscriber(key, self.inbox.callback(key)))
+            declared.enter_context(session.declare_subscriber(keys.joint_state, self.inbox.callback(keys.joint_state)))
+            declared.enter_context(session.declare_subscriber(keys.mass, self.inbox.callback(keys.mass)))
+            beats = keys.heartbeat("*")
+            declared.enter_context(session.declare_subscriber(keys.heartbeat("*"), self.inbox.callback(beats)))
             heartbeat = declared.enter_context(self.context.heartbeat_publisher(SERVICE))
             declared.enter_context(session.liveliness().declare_token(keys.alive(SERVICE)))
             self.log.info("ROS 2 node %s/%s on domain %d: %s", self.namespace, config.node_name, config.domain_id,
