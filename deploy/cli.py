@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     arm.add_argument("--urdf", type=Path, help="an arm with no shipped profile: its URDF (needs --base, --tip)")
     arm.add_argument("--base", help="base frame of the chain (with --urdf)")
     arm.add_argument("--tip", help="tip frame of the chain, where the object is held (with --urdf)")
+    for end in ("base", "tip"):
+        arm.add_argument(f"--{end}-type", choices=["body", "joint", "fixed"],
+                         help=f"which frame --{end} means where a link and a joint share the name (default: the link)")
     run = sim.add_argument_group("experiment")
     run.add_argument("--mass", type=float, default=0.25, help="object mass, kg (default 0.25)")
     run.add_argument("--com-offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
@@ -73,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--param-error", type=float, default=0.0, metavar="FRAC",
                      help="scale the estimator's link masses and inertias by 1+FRAC (the paper's ±0.2 study)")
     run.add_argument("--method", choices=METHODS, default="lsq", help="estimation method (default lsq)")
+    run.add_argument("--controller", choices=["tracking", "paper"],
+                     help="tracking: the reference's dynamics fed forward, gains from the model; paper: PD + gravity "
+                          "with the profile's gains (default: paper with --method paper, tracking otherwise)")
     run.add_argument("--grasp-at", type=float, metavar="S", help="start empty; the object appears at S seconds")
     run.add_argument("--release-at", type=float, metavar="S", help="the object vanishes at S seconds")
     run.add_argument("--tare", action="store_true",
@@ -238,6 +244,9 @@ def _simulate(args: argparse.Namespace) -> int:
             urdf=args.urdf,
             base_frame=args.base,
             tip_frame=args.tip,
+            base_frame_type=args.base_type,
+            tip_frame_type=args.tip_type,
+            controller=args.controller,
             mass_kg=0.0 if args.grasp_at is not None else args.mass,
             com_offset=tuple(args.com_offset) if args.com_offset else None,
             goal=args.goal,
@@ -508,6 +517,7 @@ _OPTION_OF_FIELD = {
     "mass_kg": "--mass", "com_offset": "--com-offset", "goal": "--goal", "duration_s": "--duration",
     "seed": "--seed", "noise_counts": "--noise-counts", "param_error": "--param-error", "robot": "--robot",
     "urdf": "--urdf", "base_frame": "--base", "tip_frame": "--tip",
+    "base_frame_type": "--base-type", "tip_frame_type": "--tip-type",
 }
 
 
@@ -540,6 +550,8 @@ def _human_summary(summary: dict[str, object]) -> str:
         f"  estimated mass  {fmt(summary['estimated_mass_kg'], ' kg', 4)} ± {fmt(summary['std_kg'], ' kg', 4)}"
         f"  (error {fmt(summary['error_pct'], '%', 2)})",
         f"  arm at rest at  {fmt(summary['stop_time_s'], ' s', 2)}",
+        f"  tracking error  {fmt(summary.get('max_tracking_error_rad'), ' rad', 3)} at most"
+        f" ({summary.get('controller', 'n/a')} controller)",
         f"  settled (±2%)   {fmt(summary['settle_time_s'], ' s after rest', 2)}",
         f"  overshoot       {fmt(summary['overshoot_pct'], '%', 1)}",
     ]

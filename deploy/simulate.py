@@ -10,6 +10,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -18,12 +19,20 @@ from armscale.gateway.safety import JointLimits, SafetyConfig, TorqueLimiter
 from armscale.gateway.sim.actuators import JointActuators
 from armscale.gateway.sim.plant import PlantConfig, SimulatedArm, profile_plant_config
 from armscale.services.controller.pd_gravity import PDGravityController
-from armscale.services.controller.trajectory import QuinticTrajectory
+from armscale.services.controller.tracking import TrackingController
+from armscale.services.controller.trajectory import QuinticTrajectory, limited_duration
 from armscale.services.estimator.core import EstimatorConfig, EstimatorTick, MassEstimator
 from armscale.services.estimator.friction_band import friction_servos
 from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.reporter.reporter import Reporter, ReporterConfig
-from armscale.shared.profiles import DEFAULT_ROBOT, RobotProfile, custom_profile, load_profile, load_robot
+from armscale.shared.profiles import (
+    DEFAULT_ROBOT,
+    RobotProfile,
+    custom_profile,
+    load_profile,
+    load_robot,
+    tracking_bandwidth,
+)
 from armscale.shared.robot_model import RobotModel
 from armscale.shared.schemas.report import MassReport
 
@@ -36,6 +45,8 @@ TARE_OF_THE_RUN = "the run's empty pass"
 """The tare ``--tare`` takes: stored nowhere, fitted on a pass over the same poses with nothing held."""
 SETTLE_BAND = 0.02
 """The estimate has settled once it stays within ±2% of the true mass."""
+TRACKING_TAIL_S = 0.5
+"""max_tracking_error_rad covers the move and this long after its end, s."""
 
 
 class SimulationConfig(BaseModel):
@@ -47,6 +58,15 @@ class SimulationConfig(BaseModel):
     urdf: Path | None = Field(default=None, description="URDF of an arm that has no shipped profile.")
     base_frame: str | None = Field(default=None, description="Base frame for urdf.")
     tip_frame: str | None = Field(default=None, description="Tip frame for urdf.")
+    base_frame_type: Literal["body", "joint", "fixed"] | None = Field(
+        default=None, description="Which frame a base name shared by a link and a joint means; default: the link."
+    )
+    tip_frame_type: Literal["body", "joint", "fixed"] | None = Field(
+        default=None, description="Which frame a tip name shared by a link and a joint means; default: the link."
+    )
+    controller: Literal["tracking", "paper"] | None = Field(
+        default=None, description="Controller; default: paper with the paper method, tracking otherwise."
+    )
     mass_kg: float = Field(default=0.25, ge=0, le=100, description="True object mass, kg.")
     com_offset: tuple[float, float, float] | None = Field(
         default=None, description="True object CoM in the grasp frame, m; default: the profile's grasp point."
@@ -118,7 +138,8 @@ def prepare(config: SimulationConfig) -> tuple[RobotProfile, RobotModel]:
     """The profile and model of the configured arm; raises ValueError with a one-line reason."""
     if config.urdf is not None:
         assert config.base_frame is not None and config.tip_frame is not None
-        profile = custom_profile(config.urdf, config.base_frame, config.tip_frame)
+        profile = custom_profile(config.urdf, config.base_frame, config.tip_frame,
+                                 base_frame_type=config.base_frame_type, tip_frame_type=config.tip_frame_type)
     else:
         profile = load_profile(config.robot)
     robot = load_robot(profile)
@@ -168,8 +189,15 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool,
     if record_tare:
         estimator.start_tare()
     tare_name = "none" if tare is None else TARE_OF_THE_RUN
-    controller = PDGravityController(nominal, np.array(profile.kp), np.array(profile.kd), grasp)
-    trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s)
+    controller_name = controller_of(config)
+    if controller_name == "paper":
+        controller: PDGravityController | TrackingController = PDGravityController(
+            nominal, np.array(profile.kp), np.array(profile.kd), grasp)
+        trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s, robot=nominal)
+    else:
+        controller = TrackingController(nominal, tracking_bandwidth(nominal, [home, goal]), grasp)
+        trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s, robot=nominal,
+                                       min_duration=limited_duration(nominal, home, goal, config.mean_speed))
 
     # The gateways' torque limiter sits between controller and plant here too, as in the distributed system.
     limiter = TorqueLimiter(JointLimits.of(robot), plant.dt, SafetyConfig().torque_rise_time_s)
@@ -187,9 +215,9 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool,
             progress("tare pass (empty gripper)" if record_tare else "simulating", step / steps)
         while changes and sample.stamp_s >= changes[0][0]:
             plant.set_payload(payload.model_copy(update={"mass_kg": changes.pop(0)[1]}))
-        q_d, v_d, _ = trajectory.sample(sample.stamp_s)
+        q_d, v_d, a_d = trajectory.sample(sample.stamp_s)
         believed = tick.confident_mass_kg or config.believed_mass_kg
-        command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d, believed)
+        command = controller.command(tick.q_ekf, tick.v_ekf, q_d, v_d, believed, a_d=a_d)
         sample = plant.step(limiter.limit(command.tau, sample.q, plant.velocity_reading()))
         tick = estimator.update(sample)
         trace.t.append(sample.stamp_s)
@@ -217,7 +245,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool,
     for event, detected_s in zip(events, detected, strict=False):
         event["detected_s"] = round(detected_s, 3)
     final_mass = sorted(config.payload_changes)[-1][1] if config.payload_changes else config.mass_kg
-    summary = summarize(trace, final_mass)
+    summary = summarize(trace, final_mass, robot)
     summary.update(
         method=config.estimator.method,
         robot=profile.name,
@@ -235,6 +263,8 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool,
         during_motion_error_pct=_during_motion_error_pct(trace, config),
         **_com_summary(tick, np.array(payload.com_offset, dtype=float)),
         torque_clamped_ticks=controller.clamp_count,
+        controller=controller_name,
+        **_tracking_summary(trace, trajectory, robot),
     )
     if config.estimator.method == "paper" and estimator.paper_joint is not None:
         summary["paper_joint"] = robot.joint_names[estimator.paper_joint]
@@ -260,6 +290,27 @@ def _covers(report: MassReport, true_mass: float, bounds: dict[str, float | None
     if low is None:
         return None
     return low <= true_mass <= (math.inf if high is None else high)
+
+
+def controller_of(config: SimulationConfig) -> str:
+    """The controller a run uses: the one named, else the paper's with the paper's method (its experiment,
+    digit for digit), else the tracking controller."""
+    if config.controller is not None:
+        return config.controller
+    return "paper" if config.estimator.method == "paper" else "tracking"
+
+
+def _tracking_summary(trace: Trace, trajectory: QuinticTrajectory, robot: RobotModel) -> dict[str, object]:
+    """max_tracking_error_rad: the largest |q_d ⊖ q_true| of any joint from the start of the move to
+    TRACKING_TAIL_S after its end, and the joint (name) where it was."""
+    t = np.array(trace.t)
+    during = (t >= trajectory.t0) & (t <= trajectory.t0 + trajectory.duration + TRACKING_TAIL_S)
+    if trajectory.duration == 0.0 or not during.any():
+        return {"max_tracking_error_rad": None}
+    errors = np.abs([robot.difference(q_d, q) for q_d, q, inside in
+                     zip(trace.q_desired, trace.q_true, during, strict=True) if inside])
+    joint = int(np.argmax(errors.max(axis=0)))
+    return {"max_tracking_error_rad": _round(float(errors.max())), "max_tracking_error_joint": robot.joint_names[joint]}
 
 
 def _com_summary(tick: EstimatorTick, true_offset: np.ndarray) -> dict[str, object]:
@@ -290,13 +341,21 @@ def _during_motion_error_pct(trace: Trace, config: SimulationConfig) -> float | 
     return _round(float(np.median(np.abs(mass[usable] - held[usable]) / held[usable])) * 100.0)
 
 
-def summarize(trace: Trace, true_mass: float) -> dict[str, object]:
-    """The run's figures of merit (see README, "What the numbers mean")."""
+def summarize(trace: Trace, true_mass: float, robot: RobotModel | None = None) -> dict[str, object]:
+    """The run's figures of merit (see README, "What the numbers mean"); positions compared by
+    ``robot.difference`` when it has continuous joints."""
     t = np.array(trace.t)
     mass = np.array(trace.mass)
     q_true = np.array(trace.q_true)
-    final_pose = q_true[t >= t[-1] - 1.0].mean(axis=0)
-    moving = np.nonzero(np.any(np.abs(q_true - final_pose) > STOP_BAND_RAD, axis=1))[0]
+    if robot is None or not robot.continuous.any():
+        final_pose = q_true[t >= t[-1] - 1.0].mean(axis=0)
+        offsets = q_true - final_pose
+    else:  # a continuous joint resting at ±π reads both: its mean and distances go round the circle
+        last = q_true[-1]
+        final_pose = robot.integrate(last, np.mean([robot.difference(last, q) for q in q_true[t >= t[-1] - 1.0]],
+                                                   axis=0))
+        offsets = np.array([robot.difference(final_pose, q) for q in q_true])
+    moving = np.nonzero(np.any(np.abs(offsets) > STOP_BAND_RAD, axis=1))[0]
     stop_index = 0 if moving.size == 0 else int(moving[-1]) + 1
     stop_time = float(t[stop_index]) if stop_index < t.size else None
     valid = ~np.isnan(mass)

@@ -6,8 +6,10 @@ The shipped profiles live beside their model files in ``shared/robots/<name>.tom
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -18,7 +20,14 @@ from armscale.shared.servos import shipped_servos
 
 ROBOTS_DIR = Path(str(resources.files("armscale.shared") / "robots"))
 DEFAULT_ROBOT = "justina"
-
+TRACKING_BANDWIDTH_HZ = 3.0
+"""The tracking controller's closed-loop natural frequency, Hz (see :func:`tracking_gains`)."""
+TRACKING_ERROR_RAD = 0.05
+"""The position error at which a joint's P term may take the effort left over by the reference, rad."""
+VELOCITY_SHARE = 0.8
+"""The share of each joint's velocity limit a reference may use at its peak (the rest is PD's to correct with)."""
+EFFORT_SHARE = 0.7
+"""The share of each joint's effort limit a reference's own torque (arm and payload) may take."""
 
 
 class RobotProfile(BaseModel):
@@ -35,6 +44,12 @@ class RobotProfile(BaseModel):
     urdf: str = Field(min_length=1, description="URDF path; relative paths are resolved beside the profile.")
     base_frame: str = Field(min_length=1, description="Frame the chain starts at; gravity is given in it.")
     tip_frame: str = Field(min_length=1, description="Last frame of the chain.")
+    base_frame_type: Literal["body", "joint", "fixed"] | None = Field(
+        default=None, description="Which frame a base name shared by a link and a joint means; default: the link."
+    )
+    tip_frame_type: Literal["body", "joint", "fixed"] | None = Field(
+        default=None, description="Which frame a tip name shared by a link and a joint means; default: the link."
+    )
     locked_joints: dict[str, float] = Field(
         default_factory=dict, description="Positions (rad or m) of joints outside the chain; others at 0."
     )
@@ -120,6 +135,8 @@ def load_robot(profile: RobotProfile) -> RobotModel:
         profile.gravity,
         profile.locked_joints,
         profile.effort_limits,
+        profile.base_frame_type,
+        profile.tip_frame_type,
     )
     for field in ("kp", "kd", "home_pose", "grasp_pose"):
         values = getattr(profile, field)
@@ -145,19 +162,28 @@ def custom_profile(
     tip_frame: str,
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81),
     max_payload_kg: float = 1.0,
+    base_frame_type: Literal["body", "joint", "fixed"] | None = None,
+    tip_frame_type: Literal["body", "joint", "fixed"] | None = None,
 ) -> RobotProfile:
     """A profile for an arm armscale has never seen, with nothing set by hand.
 
+    * Frames: a name shared by a link and a joint means the link, or the frame type given
+      (``shared/frames.py``).
     * Grasp point: the tip frame's origin.
     * Home: every joint at 0, or mid-range where 0 is outside its limits.
     * Grasp pose: of 256 seeded poses within 1 rad of home and inside the limits, the one where
       1 kg at the grasp point loads the joints most (largest ‖J_cᵀ g‖): a well-conditioned lever.
-    * PD gains: a critically damped 0.5 Hz joint on M(home)'s diagonal, Kp = M_jj·ω²,
-      Kd = max(2·M_jj·ω − B_j, 0).
+    * Joint limits: none are invented; a continuous joint's poses are drawn within ±π.
+    * PD gains (the paper's controller, and the gateway's hold): a critically damped 0.5 Hz joint on
+      M(home)'s diagonal, Kp = M_jj·ω², Kd = max(2·M_jj·ω − B_j, 0).
     * SMO: Levant's super-twisting rule α = 1.1·L, λ = 1.5·√L, with L the largest disturbance
       acceleration |M⁻¹·J_cᵀ g|·max_payload_kg over those poses, doubled for margin.
+
+    The tracking controller's gains and the trajectory's duration are not in the profile: they follow
+    from the model by :func:`tracking_bandwidth` and ``limited_duration``, for shipped arms too.
     """
-    robot = RobotModel(urdf, base_frame, tip_frame, gravity)
+    robot = RobotModel(urdf, base_frame, tip_frame, gravity, base_frame_type=base_frame_type,
+                       tip_frame_type=tip_frame_type)
     lower = np.where(np.isfinite(robot.lower_limit), robot.lower_limit, -np.pi)
     upper = np.where(np.isfinite(robot.upper_limit), robot.upper_limit, np.pi)
     home = np.where((lower <= 0) & (upper >= 0), 0.0, 0.5 * (lower + upper))
@@ -179,6 +205,8 @@ def custom_profile(
         urdf=str(Path(urdf).resolve()),
         base_frame=base_frame,
         tip_frame=tip_frame,
+        base_frame_type=base_frame_type,
+        tip_frame_type=tip_frame_type,
         gravity=gravity,
         grasp_frame=tip_frame,
         smo_lambda=1.5 * np.sqrt(bound),
@@ -188,6 +216,28 @@ def custom_profile(
         home_pose=list(home),
         grasp_pose=list(grasp_pose),
     )
+
+
+def tracking_bandwidth(robot: RobotModel, poses: Sequence[np.ndarray]) -> np.ndarray:
+    """The tracking controller's per-joint natural frequencies ω (n,), rad/s, from the model alone.
+
+    The controller's PD is M(q_d)·(Ω²·e + 2Ω·ė) (``services/controller/tracking.py``): every joint's error
+    a critically damped loop at ω_j, whatever the pose, since the gain follows the arm's inertia (a
+    folded arm's M_jj can be a hundredth of its stretched one; a fixed gain right at one pose is then
+    soft, or unstable at 250 Hz, at the other). The rule: ω_j = 2π·TRACKING_BANDWIDTH_HZ (3 Hz, an
+    error decays e-fold in 53 ms; well under the EKF's ≈50 rad/s, whose lag would otherwise
+    destabilise it), lowered where the joint's effort limit would not cover it: M_jj·ω_j²·
+    TRACKING_ERROR_RAD, with M_jj the largest over ``poses`` (the moves' start and goal), may take no
+    more than the (1 − EFFORT_SHARE) = 30% of the effort limit the reference leaves free. The
+    trajectory is stretched until its own torque fits in EFFORT_SHARE and its peak speed in
+    VELOCITY_SHARE of the limits (``services/controller/trajectory.py: limited_duration``). The
+    feed-forward carries the move itself, so the PD only answers what the model gets wrong (an unknown
+    payload, above all) and the sensor noise.
+    """
+    inertia = np.max([np.diag(robot.mass_matrix(np.asarray(q, dtype=float))) for q in poses], axis=0)
+    spare = (1.0 - EFFORT_SHARE) * robot.effort_limit
+    effort_bound = np.sqrt(spare / (inertia * TRACKING_ERROR_RAD))
+    return np.minimum(2.0 * np.pi * TRACKING_BANDWIDTH_HZ, effort_bound)
 
 
 def _first_error(e: ValidationError) -> str:
@@ -206,4 +256,5 @@ __all__ = [
     "load_profile_file",
     "load_robot",
     "shipped_robots",
+    "tracking_bandwidth",
 ]

@@ -7,6 +7,11 @@ Joint vectors on every public method are *joint coordinates*, one entry per degr
 (length ``n == model.nv``). Continuous joints are stored by Pinocchio as (cos, sin), so ``nq`` may
 exceed ``nv``; :meth:`RobotModel.configuration` maps coordinates to Pinocchio configurations with
 ``pin.integrate`` from the neutral pose, which is the identity for revolute and prismatic joints.
+A continuous joint's coordinate is its angle, any real number; the same pose has many. So positions
+are never subtracted or advanced by hand: :meth:`RobotModel.difference` (the tangent vector from one
+pose to another, ``pin.difference``: a continuous joint's shortest way round) and
+:meth:`RobotModel.integrate` (``pin.integrate``: its result wrapped into (−π, π]) do it, and are plain
+``q1 − q0`` and ``q + dq`` on an arm without continuous joints, digit for digit.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from armscale.shared.frames import FrameError, make_names_unique, mimic_joints, resolve_frame
 from armscale.shared.payload import Payload
 
 
@@ -52,6 +58,8 @@ class RobotModel:
         gravity: gravity acceleration in ``base_frame``, m/s², shape (3,).
         locked_joint_values: position for locked joints by name, rad or m (default 0).
         effort_limits: per-chain-joint effort limits overriding the URDF, N·m, shape (n,).
+        base_frame_type, tip_frame_type: which frame a name shared by a link and a joint means
+            (``shared/frames.py``: ``body``, ``joint``, ``fixed``; default: the link).
     """
 
     def __init__(
@@ -62,6 +70,8 @@ class RobotModel:
         gravity: Sequence[float],
         locked_joint_values: Mapping[str, float] | None = None,
         effort_limits: Sequence[float] | None = None,
+        base_frame_type: str | None = None,
+        tip_frame_type: str | None = None,
     ) -> None:
         path = Path(urdf_path)
         if not path.is_file():
@@ -73,11 +83,17 @@ class RobotModel:
         self.urdf_path = path
         self.base_frame = base_frame
         self.tip_frame = tip_frame
-        self.model = _reduce_to_chain(full, base_frame, tip_frame, dict(locked_joint_values or {}))
+        self._frame_types = {base_frame: base_frame_type, tip_frame: tip_frame_type}
+        self.model = _reduce_to_chain(
+            full, path, (base_frame, base_frame_type), (tip_frame, tip_frame_type), dict(locked_joint_values or {})
+        )
         self.data = self.model.createData()
         self.n = self.model.nv
         self._continuous = self.model.nq != self.model.nv
+        self.continuous = np.array([self.model.joints[j].nq == 2 for j in range(1, self.model.njoints)])
+        """(n,) bool: which joints are continuous (no limits; their angle wraps)."""
         self._neutral = pin.neutral(self.model)
+        self._frame_ids: dict[str, int] = {}
         self.joint_names: list[str] = list(self.model.names[1:])
 
         self.damping = np.array(self.model.damping, dtype=float)
@@ -96,7 +112,8 @@ class RobotModel:
         g_base = np.asarray(gravity, dtype=float)
         if g_base.shape != (3,) or not np.all(np.isfinite(g_base)):
             raise RobotModelError(f"gravity must be 3 finite values, got {list(gravity)}")
-        base_rotation = self.frame_placement(np.zeros(self.n), base_frame).rotation
+        pin.framesForwardKinematics(self.model, self.data, self._neutral)
+        base_rotation = self.data.oMf[self._base_frame_id()].rotation
         self.gravity = base_rotation @ g_base
         self.model.gravity = pin.Motion(self.gravity, np.zeros(3))
 
@@ -145,10 +162,37 @@ class RobotModel:
             return q
         return pin.integrate(self.model, self._neutral, q)
 
+    def integrate(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """The coordinates (n,) of the pose reached from ``q`` along the tangent ``dq`` (n,), ``pin.integrate``.
+
+        A continuous joint's result lies in (−π, π]; elsewhere this is ``q + dq``.
+        """
+        if not self._continuous:
+            return q + dq
+        return pin.difference(self.model, self._neutral, pin.integrate(self.model, self.configuration(q), dq))
+
+    def difference(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
+        """The tangent (n,) from pose ``q0`` to pose ``q1``, ``pin.difference``: ``integrate(q0, it)`` is ``q1``.
+
+        A continuous joint's part lies in (−π, π], its shortest way round; elsewhere this is ``q1 − q0``.
+        """
+        if not self._continuous:
+            return q1 - q0
+        return pin.difference(self.model, self.configuration(q0), self.configuration(q1))
+
     def frame_id(self, name: str) -> int:
-        if not self.model.existFrame(name):
-            raise RobotModelError(f"frame '{name}' is not in the arm chain of {self.urdf_path.name}")
-        return self.model.getFrameId(name)
+        """The id of frame ``name`` in the chain; a name shared by a link and a joint as ``shared/frames.py`` says."""
+        frame_id = self._frame_ids.get(name)
+        if frame_id is None:
+            try:
+                frame_id = resolve_frame(self.model, name, self._frame_types.get(name))
+            except FrameError as e:
+                raise RobotModelError(f"{e} (the arm chain of {self.urdf_path.name})") from None
+            self._frame_ids[name] = frame_id
+        return frame_id
+
+    def _base_frame_id(self) -> int:
+        return self.frame_id(self.base_frame)
 
     # -- dynamics (Pinocchio only) -------------------------------------------------------------
 
@@ -159,10 +203,14 @@ class RobotModel:
     def forward_dynamics_derivatives(
         self, q: np.ndarray, v: np.ndarray, tau: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(∂q̈/∂q, ∂q̈/∂v, M⁻¹), each (n, n), from ``computeABADerivatives``, damping included."""
-        if self._continuous:
-            raise RobotModelError("analytic ABA derivatives need coordinates with nq == nv")
-        ddq_dq, ddq_dv, minv = pin.computeABADerivatives(self.model, self.data, q, v, tau - self.damping * v)
+        """(∂q̈/∂q, ∂q̈/∂v, M⁻¹), each (n, n), from ``computeABADerivatives``, damping included.
+
+        ∂q̈/∂q is taken along the tangent space (Pinocchio's convention), which for 1-DoF joints is the
+        derivative along the joint coordinate, continuous joints included.
+        """
+        ddq_dq, ddq_dv, minv = pin.computeABADerivatives(
+            self.model, self.data, self.configuration(q), v, tau - self.damping * v
+        )
         minv = self._symmetric(minv)
         return ddq_dq.copy(), ddq_dv - minv * self.damping[np.newaxis, :], minv
 
@@ -273,15 +321,23 @@ class RobotModel:
 
 
 def _reduce_to_chain(
-    full: pin.Model, base_frame: str, tip_frame: str, locked_values: dict[str, float]
+    full: pin.Model,
+    path: Path,
+    base: tuple[str, str | None],
+    tip: tuple[str, str | None],
+    locked_values: dict[str, float],
 ) -> pin.Model:
-    for field, name in (("base_frame", base_frame), ("tip_frame", tip_frame)):
-        if not full.existFrame(name):
-            raise RobotModelError(
-                f"frame '{name}' is not in the URDF (frames: {[f.name for f in full.frames]})", field=field
-            )
-    base_joint = full.frames[full.getFrameId(base_frame)].parentJoint
-    tip_joint = full.frames[full.getFrameId(tip_frame)].parentJoint
+    frames = {}
+    for field, (name, frame_type) in (("base_frame", base), ("tip_frame", tip)):
+        try:
+            frames[field] = resolve_frame(full, name, frame_type)
+        except FrameError as e:
+            raise RobotModelError(str(e), field=field) from None
+    base_frame, tip_frame = base[0], tip[0]
+    full = pin.Model(full)
+    make_names_unique(full, {base_frame: frames["base_frame"], tip_frame: frames["tip_frame"]})
+    base_joint = full.frames[frames["base_frame"]].parentJoint
+    tip_joint = full.frames[frames["tip_frame"]].parentJoint
     upstream_of_base = set(full.supports[base_joint])
     chain = [j for j in full.supports[tip_joint] if j not in upstream_of_base]
     if base_joint not in full.supports[tip_joint]:
@@ -289,10 +345,18 @@ def _reduce_to_chain(
                               field="tip_frame")
     if not chain:
         raise RobotModelError(f"no joint moves between '{base_frame}' and '{tip_frame}'", field="tip_frame")
+    mimics = mimic_joints(path)
     for joint_id in chain:
+        name = full.names[joint_id]
         if full.joints[joint_id].nv != 1:
             raise RobotModelError(
-                f"joint '{full.names[joint_id]}' has {full.joints[joint_id].nv} DoF; armscale needs 1-DoF joints"
+                f"joint '{name}' ({full.joints[joint_id].shortname()}) has {full.joints[joint_id].nv} DoF; "
+                "armscale needs 1-DoF joints (revolute, continuous or prismatic)"
+            )
+        if name in mimics:
+            raise RobotModelError(
+                f"joint '{name}' mimics '{mimics[name]}': armscale does not model mimic joints in the arm chain "
+                "(choose a tip before it, or lock it)"
             )
     unknown = set(locked_values) - set(full.names)
     if unknown:

@@ -337,9 +337,35 @@ def test_continuous_joint_point_jacobian_matches_finite_differences(continuous_r
     np.testing.assert_allclose(robot.point_jacobian(q, "tip", offset), fd, rtol=1e-6, atol=1e-9)
 
 
-def test_continuous_joint_refuses_analytic_derivatives(continuous_robot):
-    with pytest.raises(RobotModelError, match="nq == nv"):
-        continuous_robot.forward_dynamics_derivatives(np.zeros(2), np.zeros(2), np.zeros(2))
+def test_continuous_joint_analytic_derivatives_match_finite_differences(continuous_robot):
+    """Across the wrap too: at q = 3.1 a step of ±1e-6 stays on one side of π, the angle's chart is smooth."""
+    robot = continuous_robot
+    for q in (np.array([0.8, -0.4]), np.array([3.1, 1.2])):
+        v, tau = np.array([0.3, -0.5]), np.array([0.2, 0.1])
+        da_dq, da_dv, _ = robot.forward_dynamics_derivatives(q, v, tau)
+        by_q = _central_difference(lambda x, v=v, tau=tau: robot.forward_dynamics(x, v, tau), q)
+        by_v = _central_difference(lambda x, q=q, tau=tau: robot.forward_dynamics(q, x, tau), v)
+        np.testing.assert_allclose(da_dq, by_q, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(da_dv, by_v, rtol=1e-5, atol=1e-6)
+
+
+def test_continuous_joint_difference_takes_the_short_way_round(continuous_robot):
+    robot = continuous_robot
+    near_pi, past_pi = np.array([3.1, 0.5]), np.array([-3.1, 0.7])
+    np.testing.assert_allclose(robot.difference(near_pi, past_pi), [2 * math.pi - 6.2, 0.2], atol=1e-12)
+    turned = near_pi + np.array([2 * math.pi, 0.0])
+    np.testing.assert_allclose(robot.difference(near_pi, turned), [0.0, 0.0], atol=1e-12)
+    reached = robot.integrate(near_pi, np.array([0.1, 0.2]))
+    np.testing.assert_allclose(reached, [3.2 - 2 * math.pi, 0.7], atol=1e-12)  # wrapped into (−π, π]
+    np.testing.assert_allclose(robot.difference(near_pi, reached), [0.1, 0.2], atol=1e-12)
+
+
+def test_revolute_only_difference_and_integrate_are_plain_arithmetic():
+    robot = RobotModel(JUSTINA_URDF, "shoulders_left_link", "left_arm_grip_center", (9.81, 0, 0))
+    q0, q1 = np.linspace(-1.0, 1.0, robot.n), np.linspace(0.3, -2.0, robot.n)
+    assert np.array_equal(robot.difference(q0, q1), q1 - q0)
+    assert np.array_equal(robot.integrate(q0, q1), q0 + q1)
+    assert not robot.continuous.any()
 
 
 # -- errors ----------------------------------------------------------------------------------------------

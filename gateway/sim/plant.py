@@ -231,16 +231,18 @@ class SimulatedArm:
         return friction, stuck
 
     def _rk4(self, tau: np.ndarray, h: float) -> None:
-        fd = self.robot.forward_dynamics
+        # Positions advance by robot.integrate (a continuous joint's angle stays in (−π, π]); on 1-DoF
+        # joints that is exact, stage by stage, so this is RK4 on the joint coordinates.
+        fd, step = self.robot.forward_dynamics, self.robot.integrate
         q, v = self.q, self.v
         a1 = fd(q, v, tau)
-        q2, v2 = q + 0.5 * h * v, v + 0.5 * h * a1
+        q2, v2 = step(q, 0.5 * h * v), v + 0.5 * h * a1
         a2 = fd(q2, v2, tau)
-        q3, v3 = q + 0.5 * h * v2, v + 0.5 * h * a2
+        q3, v3 = step(q, 0.5 * h * v2), v + 0.5 * h * a2
         a3 = fd(q3, v3, tau)
-        q4, v4 = q + h * v3, v + h * a3
+        q4, v4 = step(q, h * v3), v + h * a3
         a4 = fd(q4, v4, tau)
-        self.q = q + h / 6.0 * (v + 2 * v2 + 2 * v3 + v4)
+        self.q = step(q, h / 6.0 * (v + 2 * v2 + 2 * v3 + v4))
         self.v = v + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
 
     def _substeps_for(self, q: np.ndarray) -> int:

@@ -1,4 +1,6 @@
-"""PD + gravity control on the EKF states: u = G(q̂) + Kp(q_d − q̂) + Kd(q̇_d − q̂̇).
+"""PD + gravity control on the EKF states: u = G(q̂) + Kp(q_d ⊖ q̂) + Kd(q̇_d − q̂̇), the paper's controller.
+
+``q_d ⊖ q̂`` is ``robot.difference`` (a continuous joint's shortest way round; plain q_d − q̂ elsewhere).
 
 Once the estimator is confident of the payload's mass m̂, G(q̂) also holds the payload's weight,
 −m̂·J_cᵀg: the arm then reaches its goal instead of sagging by m̂·g·l/Kp, which on a light arm
@@ -44,10 +46,12 @@ class PDGravityController:
         self.clamp_count = 0
 
     def command(
-        self, q_hat: np.ndarray, v_hat: np.ndarray, q_d: np.ndarray, v_d: np.ndarray, payload_mass_kg: float = 0.0
+        self, q_hat: np.ndarray, v_hat: np.ndarray, q_d: np.ndarray, v_d: np.ndarray, payload_mass_kg: float = 0.0,
+        a_d: np.ndarray | None = None,
     ) -> ClampedTorque:
-        """Torque for EKF state (q̂, q̂̇) and desired (q_d, q̇_d), rad and rad/s, each (n,)."""
-        u = self.robot.gravity_torque(q_hat) + self.kp * (q_d - q_hat) + self.kd * (v_d - v_hat)
+        """Torque for EKF state (q̂, q̂̇) and desired (q_d, q̇_d), rad and rad/s, each (n,); PD + gravity
+        feeds nothing forward, so the desired acceleration ``a_d`` is not used."""
+        u = self.robot.gravity_torque(q_hat) + self.kp * self.robot.difference(q_hat, q_d) + self.kd * (v_d - v_hat)
         if payload_mass_kg > 0.0:
             u = u - payload_mass_kg * self.robot.payload_gravity_regressor(q_hat, self.grasp.frame, self.grasp.offset)
         limit = self.robot.effort_limit

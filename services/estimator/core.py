@@ -200,6 +200,8 @@ class MassEstimator:
         self._still = False
         self.band = self._friction_band(config, servos)
         self._changes_seen = 0
+        self._track: np.ndarray | None = None
+        self._last_q = np.zeros(n)
 
     def _friction_band(self, config: EstimatorConfig, profile_servos: list[str] | None) -> FrictionBand | None:
         if config.friction.model == "none":
@@ -225,6 +227,7 @@ class MassEstimator:
         self.velocity_filter.reset()
         self.velocity = np.zeros(n)
         self._window_centre.clear()
+        self._track = None
         if self.method.tracker is not None and not resume:
             self.method.tracker.reset()
         self.method.reset(sample, self.tare, resume)
@@ -259,7 +262,7 @@ class MassEstimator:
         self._follow_tare_coverage(sample.q)
         if self.smo is not None:
             self.smo.update(sample.q, sample.tau_applied, self.h)
-        self.velocity = self.velocity_filter(sample.q, sample.stamp_s)
+        self.velocity = self.velocity_filter(self._unwrapped(sample.q), sample.stamp_s)
         self._update_stillness()
         self._window_centre.append(sample)
         estimate = self.method.estimate(Signals(
@@ -367,6 +370,19 @@ class MassEstimator:
             self._fault_torque = tracker.held_kg * self.robot.payload_gravity_regressor(
                 self.ekf.q, self.grasp.frame, self.grasp.offset
             )
+
+    def _unwrapped(self, q: np.ndarray) -> np.ndarray:
+        """The measured positions (n,) as one unbroken track, for their slope: a continuous joint's reading
+        jumps by 2π where it wraps, so its track moves on by ``robot.difference`` from the last reading."""
+        continuous = self.robot.continuous
+        if not continuous.any():
+            return q
+        if self._track is None:
+            self._track = np.array(q, dtype=float)
+        else:
+            self._track = np.where(continuous, self._track + self.robot.difference(self._last_q, q), q)
+        self._last_q = np.array(q, dtype=float)
+        return self._track
 
     def _update_stillness(self) -> None:
         speed = float(np.max(np.abs(self.velocity)))

@@ -7,6 +7,10 @@ State x = [q; q̇] (2n,), rad and rad/s. The process model is the empty arm's fo
 
 and its Jacobian F comes from Pinocchio's analytic ABA derivatives at every step (the authors'
 code used a constant matrix). The measurement is z = q (H = [I 0]).
+
+The positions live on the arm's configuration space, not in a vector space: the state is advanced with
+``robot.integrate`` and the innovation is ``robot.difference(q⁻, z)``, so P and every Jacobian are on the
+n-dimensional tangent space and a continuous joint's reading wrapping from π to −π is a small innovation.
 """
 
 from __future__ import annotations
@@ -58,7 +62,7 @@ class ExtendedKalmanFilter:
         Q: process noise per step, Q·h (2n, 2n).
         R: measurement noise (n, n).
         x_prior, P_prior: the last prediction, before the measurement.
-        y: last innovation z − q⁻ (n,), rad.
+        y: last innovation z ⊖ q⁻ (n,), rad (``robot.difference``).
         S: last innovation covariance (n, n).
         K: last Kalman gain (2n, n).
     """
@@ -101,7 +105,7 @@ class ExtendedKalmanFilter:
         a = self.robot.forward_dynamics(q, v, tau)
         da_dq, da_dv, _ = self.robot.forward_dynamics_derivatives(q, v, tau)
         v_next = v + h * a
-        self.x_prior = np.concatenate([q + h * v_next, v_next])
+        self.x_prior = np.concatenate([self.robot.integrate(q, h * v_next), v_next])
         eye = np.eye(n)
         self.F = np.block([[eye + h * h * da_dq, h * eye + h * h * da_dv], [h * da_dq, eye + h * da_dv]])
         self.P_prior = self.F @ self.P @ self.F.T + self.Q
@@ -109,10 +113,12 @@ class ExtendedKalmanFilter:
     def update(self, z: np.ndarray) -> None:
         """Correct with measured positions ``z`` (n,) rad."""
         n = self.n
-        self.y = z - self.x_prior[:n]
+        self.y = self.robot.difference(self.x_prior[:n], z)
         self.S = self.P_prior[:n, :n] + self.R
         self.K = np.linalg.solve(self.S, self.P_prior[:n, :]).T
-        self.x = self.x_prior + self.K @ self.y
+        correction = self.K @ self.y
+        self.x = np.concatenate([self.robot.integrate(self.x_prior[:n], correction[:n]),
+                                 self.x_prior[n:] + correction[n:]])
         # Joseph form: stays symmetric positive definite under rounding, where (I − KH)P does not.
         i_kh = np.eye(2 * n)
         i_kh[:, :n] -= self.K

@@ -103,7 +103,7 @@ class SuperTwistingObserver:
 
     def _implicit_step(self, q_next: np.ndarray, tau: np.ndarray, h: float) -> None:
         self.f = self.robot.forward_dynamics(self._q_meas, self.v_hat, tau)
-        w = q_next - self.q_hat - h * self.v_hat - h * h * self.f
+        w = self.robot.difference(self.q_hat, q_next) - h * self.v_hat - h * h * self.f
         band = h * h * self.alpha
         outside = np.abs(w) > band
         s = np.where(outside, np.sign(w), w / band)
@@ -112,7 +112,7 @@ class SuperTwistingObserver:
         e = np.sign(w) * root * root
         self.z2 = self.alpha * s
         self.v_hat = self.v_hat + h * (self.f + self.z2)
-        self.q_hat = q_next - e
+        self.q_hat = self.robot.integrate(q_next, -e)
 
     def _explicit_steps(self, q_next: np.ndarray, tau: np.ndarray, h: float) -> None:
         substeps = self.config.substeps
@@ -120,14 +120,15 @@ class SuperTwistingObserver:
         gamma = self.config.sign_smoothing
         z2_sum = np.zeros_like(self.q_hat)
         f_sum = np.zeros_like(self.q_hat)
+        step = self.robot.difference(self._q_meas, q_next)
         for i in range(substeps):
-            q_meas = self._q_meas + (q_next - self._q_meas) * (i / substeps)
-            e = q_meas - self.q_hat
+            q_meas = self.robot.integrate(self._q_meas, step * (i / substeps))
+            e = self.robot.difference(self.q_hat, q_meas)
             s = np.sign(e) if gamma is None else np.tanh(e / (2.0 * gamma))
             f = self.robot.forward_dynamics(q_meas, self.v_hat, tau)
             z1 = self.lam * np.sqrt(np.abs(e)) * s
             z2 = self.alpha * s
-            self.q_hat = self.q_hat + dt * (self.v_hat + z1)
+            self.q_hat = self.robot.integrate(self.q_hat, dt * (self.v_hat + z1))
             self.v_hat = self.v_hat + dt * (f + z2)
             z2_sum += z2
             f_sum += f
