@@ -7,8 +7,8 @@
 Each arm runs ``armscale simulate --urdf … --base … --tip …`` as a user would (``deploy.simulate.run`` with
 the automatic profile, the tracking controller, the default ``lsq``), 20 simulated seconds, seed 0.
 Nothing is set per arm but the chain (its URDF, base and tip frame) and the mass, which follows one rule
-from the model: half of what the arm can hold at its grasp pose with 30% of every joint's effort limit
-above its own gravity (the share the trajectory leaves the PD), rounded down to 10 g and at most 2 kg.
+from the model: a quarter of what the arm could hold at its grasp pose with the effort its own gravity
+leaves each joint, rounded down to 10 g, at least 50 g and at most 2 kg.
 
 Columns: ``dof``; ``chain`` (base → tip, and how many of the joints are continuous); ``mass kg``;
 ``error %`` (the last published estimate); ``track rad`` (max_tracking_error_rad: the worst joint's
@@ -31,7 +31,6 @@ import numpy as np
 from _common import Column, emit, parallel_map, report_warnings, run_quietly
 
 from armscale.deploy.simulate import SimulationConfig, prepare
-from armscale.shared.profiles import EFFORT_SHARE
 
 
 @dataclass(frozen=True)
@@ -67,6 +66,7 @@ COLUMNS = [
 ]
 MAX_MASS_KG = 2.0
 MASS_STEP_KG = 0.01
+MIN_MASS_KG = 0.05
 
 
 def robots_dir() -> Path:
@@ -83,10 +83,10 @@ def carried_mass(config: SimulationConfig) -> float:
     profile, robot = prepare(config)
     pose = np.array(profile.grasp_pose)
     lever = np.abs(robot.payload_gravity_regressor(pose, profile.grasp_frame, np.array(profile.grasp_offset)))
-    spare = (1.0 - EFFORT_SHARE) * robot.effort_limit - np.abs(robot.gravity_torque(pose))
+    spare = robot.effort_limit - np.abs(robot.gravity_torque(pose))
     loaded = lever > 1e-6
     capacity = float(np.min(spare[loaded] / lever[loaded])) if loaded.any() else MAX_MASS_KG
-    return min(MAX_MASS_KG, max(MASS_STEP_KG, math.floor(0.5 * capacity / MASS_STEP_KG) * MASS_STEP_KG))
+    return min(MAX_MASS_KG, max(MIN_MASS_KG, math.floor(0.25 * capacity / MASS_STEP_KG) * MASS_STEP_KG))
 
 
 def run_arm(job: tuple[Arm, Path, float]) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from armscale.shared.servos import shipped_servos
 
 ROBOTS_DIR = Path(str(resources.files("armscale.shared") / "robots"))
 DEFAULT_ROBOT = "justina"
-TRACKING_BANDWIDTH_HZ = 3.0
+TRACKING_BANDWIDTH_HZ = 4.0
 """The tracking controller's closed-loop natural frequency, Hz (see :func:`tracking_gains`)."""
 TRACKING_ERROR_RAD = 0.05
 """The position error at which a joint's P term may take the effort left over by the reference, rad."""
@@ -174,6 +174,10 @@ def custom_profile(
     * Grasp pose: of 256 seeded poses within 1 rad of home and inside the limits, the one where
       1 kg at the grasp point loads the joints most (largest ‖J_cᵀ g‖): a well-conditioned lever.
     * Joint limits: none are invented; a continuous joint's poses are drawn within ±π.
+    * Drives: 16-bit torque commands over ±effort limit (an arm's URDF says nothing of its drives,
+      and an unknown arm's are rarely Dynamixels: industrial current loops resolve 12-16 bits). The
+      shipped profiles' 10 bits over the Kinova's ±20 N·m wrist are 0.04 N·m steps, against a wrist so
+      light that its PD gain is 0.35 N·m/rad: the arm dithers by a tenth of a radian.
     * PD gains (the paper's controller, and the gateway's hold): a critically damped 0.5 Hz joint on
       M(home)'s diagonal, Kp = M_jj·ω², Kd = max(2·M_jj·ω − B_j, 0).
     * SMO: Levant's super-twisting rule α = 1.1·L, λ = 1.5·√L, with L the largest disturbance
@@ -209,6 +213,7 @@ def custom_profile(
         tip_frame_type=tip_frame_type,
         gravity=gravity,
         grasp_frame=tip_frame,
+        torque_bits=16,
         smo_lambda=1.5 * np.sqrt(bound),
         smo_alpha=1.1 * bound,
         kp=list(inertia * omega**2),

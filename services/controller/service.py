@@ -1,4 +1,5 @@
-"""The controller process: goals, then quintic trajectories, then PD + gravity, then torque.
+"""The controller process: goals, then quintic trajectories, then the tracking controller (or the paper's
+PD + gravity, ``[controller] controller = "paper"``), then torque.
 
 Driven by ``estimate/state``: every state estimate gets one ``torque_command`` answering the
 sample it was computed from. Until the first goal it holds the pose it first saw.
@@ -22,6 +23,7 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import zenoh
@@ -29,8 +31,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from armscale.services.controller.memory import GoalMemory
 from armscale.services.controller.pd_gravity import PDGravityController
-from armscale.services.controller.trajectory import QuinticTrajectory
+from armscale.services.controller.tracking import TrackingController
+from armscale.services.controller.trajectory import QuinticTrajectory, limited_duration
 from armscale.shared.heartbeat import HeartbeatPublisher
+from armscale.shared.profiles import tracking_bandwidth
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.estimate import StateEstimate
@@ -59,6 +63,9 @@ def _default_goal_dir() -> Path:
 class ControllerServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     mean_speed: float = Field(default=0.5, gt=0, le=10, description="Quintic mean speed of the largest move, rad/s.")
+    controller: Literal["tracking", "paper"] = Field(
+        default="tracking", description="tracking: the reference's dynamics fed forward, gains from the model, "
+        "moves stretched to the joints' limits; paper: PD + gravity with the profile's gains.")
     goal_dir: Path = Field(default_factory=_default_goal_dir,
                            description="Folder of the last accepted goal, one file per robot and router.")
 
@@ -73,9 +80,15 @@ class ControllerService:
         self.log = context.log
         self.keys = context.keys
         profile = context.profile
-        self.controller = PDGravityController(
-            self.robot, np.array(profile.kp), np.array(profile.kd), profile.grasp_point()
-        )
+        self.controller: PDGravityController | TrackingController
+        if config.controller == "paper":
+            self.controller = PDGravityController(
+                self.robot, np.array(profile.kp), np.array(profile.kd), profile.grasp_point()
+            )
+        else:
+            poses = [np.array(profile.home_pose), np.array(profile.grasp_pose)]
+            self.controller = TrackingController(self.robot, tracking_bandwidth(self.robot, poses),
+                                                 profile.grasp_point())
         # The main loop waits on estimate/state with a timeout (it must beat even without states), which
         # Zenoh's channels cannot do: recv() blocks for good, try_recv() not at all. Hence our Inbox.
         self.inbox = Inbox(maxsize=64)
@@ -203,13 +216,19 @@ class ControllerService:
         if self._previous is not None:  # where the next quintic will start from (see _command)
             start = np.array(self._previous.q) if self.trajectory is None else self.trajectory.sample(
                 self._previous.stamp)[0]
-            duration_s = QuinticTrajectory(start, q, self.config.mean_speed).duration
+            duration_s = self._trajectory(start, q, 0.0).duration
         self.log.info("goal %s", np.round(goal.q, 3).tolist())
         try:
             self.memory.store(goal)
         except OSError as e:  # the goal still stands; only a restarted controller would not know it
             self.log.warning("could not keep the goal in %s: %s", self.memory.path, e)
         return GoalResult(accepted=True, duration_s=duration_s)
+
+    def _trajectory(self, start: np.ndarray, goal: np.ndarray, t0: float) -> QuinticTrajectory:
+        """The quintic from ``start`` to ``goal``; for the tracking controller, stretched to the joints' limits."""
+        speed = self.config.mean_speed
+        shortest = 0.0 if self.config.controller == "paper" else limited_duration(self.robot, start, goal, speed)
+        return QuinticTrajectory(start, goal, speed, t0=t0, robot=self.robot, min_duration=shortest)
 
     def _resumed(self, state: StateEstimate, now: float) -> str | None:
         """Why ``state`` does not continue the previous one, or None when it does."""
@@ -220,7 +239,7 @@ class ControllerService:
             return f"sample {state.seq} after {previous.seq}"
         if state.seq - previous.seq > RESUME_GAP_SAMPLES or now - self._previous_at > RESUME_GAP_S:
             return f"a gap of {state.seq - previous.seq} samples, {now - self._previous_at:.2f} s"
-        jump = float(np.max(np.abs(np.array(state.q) - np.array(previous.q))))
+        jump = float(np.max(np.abs(self.robot.difference(np.array(previous.q), np.array(state.q)))))
         if jump > RESUME_JUMP_RAD:
             return f"a {jump:.3f} rad jump"
         return None
@@ -248,10 +267,10 @@ class ControllerService:
         if self._pending_goal is not None or self.trajectory is None:
             start = q_hat if self.trajectory is None else self.trajectory.sample(state.stamp)[0]
             goal = start if self._pending_goal is None else self._pending_goal
-            self.trajectory = QuinticTrajectory(start, goal, self.config.mean_speed, t0=state.stamp)
+            self.trajectory = self._trajectory(start, goal, state.stamp)
             self._pending_goal = None
-        q_d, v_d, _ = self.trajectory.sample(state.stamp)
+        q_d, v_d, a_d = self.trajectory.sample(state.stamp)
         payload_kg = self._payload(state, now)
-        command = self.controller.command(q_hat, v_hat, q_d, v_d, payload_kg)
+        command = self.controller.command(q_hat, v_hat, q_d, v_d, payload_kg, a_d=a_d)
         return TorqueCommand(answers_stamp=state.stamp, answers_seq=state.seq, tau=command.tau.tolist(),
                              payload_mass_kg=payload_kg, q_desired=q_d.tolist())
