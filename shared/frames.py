@@ -8,10 +8,10 @@ A URDF gives Pinocchio one frame per link (``BODY``) and one per joint (``JOINT`
 2. else the **link** (``BODY``): what ROS tools, tf and MoveIt mean by a frame name;
 3. else the fixed joint's frame, then the moving joint's, then an operational or sensor frame.
 
-A name no frame has is answered with the closest names the URDF does have. Pinocchio itself cannot
-reduce a model with shared names (``buildReducedModel`` looks frames up by name alone), so before the
-chain is cut out, :func:`make_names_unique` leaves each name on the frame it means and renames the
-others ``name#type`` (``tool#fixed``).
+A name no frame has is answered with the closest names the URDF does have (all of them, if none is
+close). Pinocchio itself cannot reduce a model with shared names (``buildReducedModel`` looks frames
+up by name alone), so before the chain is cut out, :func:`make_names_unique` leaves each name on the
+frame it means and renames the others ``name#type`` (``tool#fixed``).
 """
 
 from __future__ import annotations
@@ -51,9 +51,9 @@ def resolve_frame(model: pin.Model, name: str, frame_type: str | None = None) ->
         raise FrameError(f"unknown frame type '{frame_type}' (one of {', '.join(FRAME_TYPES)})")
     matches = [i for i, frame in enumerate(model.frames) if frame.name == name]
     if not matches:
-        names = sorted({frame.name for frame in model.frames})
-        close = difflib.get_close_matches(name, names, n=5, cutoff=0.5)
-        hint = f"close matches: {', '.join(close)}" if close else f"{len(names)} frames, e.g. {', '.join(names[:5])}"
+        names = [frame.name for frame in model.frames]
+        close = difflib.get_close_matches(name, sorted(set(names)), n=5, cutoff=0.5)
+        hint = f"close matches: {', '.join(close)}" if close else f"frames: {names}"
         raise FrameError(f"frame '{name}' is not in the URDF ({hint})")
     types = {model.frames[i].type: i for i in reversed(matches)}  # the first frame of each type
     if frame_type is not None:
