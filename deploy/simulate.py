@@ -293,11 +293,14 @@ def _covers(report: MassReport, true_mass: float, bounds: dict[str, float | None
 
 
 def controller_of(config: SimulationConfig) -> str:
-    """The controller a run uses: the one named, else the paper's with the paper's method (its experiment,
-    digit for digit), else the tracking controller."""
+    """The controller a run uses: the one named; else, on a shipped robot, the paper's PD + gravity with the
+    profile's gains (the paper's experiment and every figure before the tracking controller, digit for digit,
+    and what the stack runs by default); on an arm with an automatic profile (``urdf``), which has no hand-set
+    gains, the tracking controller. The tracking controller with a tare lags the paper's on Justina with a
+    −20% model (+2.9% at 12 s, +1.2% at 20 s, against +0.2%), which is why it is not the default yet."""
     if config.controller is not None:
         return config.controller
-    return "paper" if config.estimator.method == "paper" else "tracking"
+    return "tracking" if config.urdf is not None else "paper"
 
 
 def _tracking_summary(trace: Trace, trajectory: QuinticTrajectory, robot: RobotModel) -> dict[str, object]:
