@@ -22,6 +22,7 @@ CASES = {
     "katana_0.1": {"robot": "katana", "mass_kg": 0.1},
     "katana_0.2": {"robot": "katana", "mass_kg": 0.2},
     "justina_paper": {"estimator": {"method": "paper"}},
+    "justina_tracking": {"controller": "tracking"},
     "justina_under": {"param_error": -0.2},
     "justina_over": {"param_error": 0.2},
     # 3 cm off the grip centre, along the grasp frame's x (the fingers) and z.
@@ -51,13 +52,11 @@ def test_an_object_off_centre_is_weighed_and_located(summaries, case):
     s = summaries[case]
     assert abs(s["error_pct"]) <= 1.0
     assert s["com_error_m"] <= 0.01
-    # Settled by 6 s, when the paper's PD + gravity had just brought the arm to rest (the tracking controller
-    # does so at 3.4 s, and the CoM fit takes up to 1.4 s more).
-    assert s["settle_time_s"] is not None and s["stop_time_s"] + s["settle_time_s"] <= 6.0
+    assert s["settle_time_s"] is not None and s["settle_time_s"] <= 1.0
 
 
 def test_the_tracking_controller_keeps_justina_on_its_path(summaries):
-    tracking, paper = summaries["justina_default"], summaries["justina_paper"]
+    tracking, paper = summaries["justina_tracking"], summaries["justina_default"]
     assert tracking["controller"] == "tracking" and paper["controller"] == "paper"
     assert tracking["max_tracking_error_rad"] <= 0.05
     assert paper["max_tracking_error_rad"] > 0.1  # the paper's soft PD + gravity: 0.19 rad at joint 6
