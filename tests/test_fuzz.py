@@ -225,7 +225,7 @@ def test_live_stack_counts_every_bad_message_stays_up_and_goes_on_weighing():
         # service log its running total, which then covers the whole flood.
         time.sleep(REJECT_LOG_INTERVAL_S + 0.2)
         for target in flush.values():
-            session.put(keys.key(target.suffix), b"\xc1")
+            session.put(keys.key(target.suffix), b"\xc1", congestion_control=zenoh.CongestionControl.BLOCK)
         expected = Counter(t.service for t, _, _ in puts) + Counter(list(flush))
         deadline = time.monotonic() + 10
         while _reject_totals(lines) != expected and time.monotonic() < deadline:
