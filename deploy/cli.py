@@ -550,8 +550,8 @@ def _human_summary(summary: dict[str, object]) -> str:
         f"  estimated mass  {fmt(summary['estimated_mass_kg'], ' kg', 4)} ± {fmt(summary['std_kg'], ' kg', 4)}"
         f"  (error {fmt(summary['error_pct'], '%', 2)})",
         f"  arm at rest at  {fmt(summary['stop_time_s'], ' s', 2)}",
-        f"  tracking error  {fmt(summary.get('max_tracking_error_rad'), ' rad', 3)} at most"
-        f" ({summary.get('controller', 'n/a')} controller)",
+        *([f"  tracking error  {fmt(summary['max_tracking_error_rad'], ' rad', 3)} at most"
+           f" ({summary.get('controller', 'n/a')} controller)"] if "max_tracking_error_rad" in summary else []),
         f"  settled (±2%)   {fmt(summary['settle_time_s'], ' s after rest', 2)}",
         f"  overshoot       {fmt(summary['overshoot_pct'], '%', 1)}",
     ]
