@@ -186,13 +186,10 @@ class FrictionBand:
         low_kg, high_kg = (0.0, MAX_PAYLOAD_KG) if self.bounds is None or self.bounds.empty else (
             self.bounds.low_kg, min(self.bounds.high_kg, MAX_PAYLOAD_KG))
         # The links' torque on each joint is −(C·q̇ + G) of the arm and what it holds, as the plant's budget takes it.
-        external0 = np.array([s - robot.damping * v for s, v in zip(static0, vs, strict=True)])
-        budgets = []
-        for mass in (low_kg, high_kg):
-            load = -(external0 + mass * np.array(gravity1))
-            for gain in (1.0 - self.delta, 1.0 + self.delta):
-                budgets.append(np.mean([self.budget(gain * ui, li, vi) for ui, li, vi in zip(us, load, vs,
-                                                                                            strict=True)], axis=0))
+        external0 = np.array(static0) - robot.damping * vs
+        # One budget call per (mass, gain) over the block's samples (k, n): the budget is elementwise.
+        budgets = [self.budget(gain * us, -(external0 + mass * np.array(gravity1)), vs).mean(axis=0)
+                   for mass in (low_kg, high_kg) for gain in (1.0 - self.delta, 1.0 + self.delta)]
         budget_low, budget_high = np.min(budgets, axis=0), np.max(budgets, axis=0)
         sliding = np.sign(vs[0]) * (np.all(vs > SLIDING_SPEED, axis=0) | np.all(vs < -SLIDING_SPEED, axis=0))
         stuck = np.all(np.abs(vs) < STUCK_SPEED, axis=0)
