@@ -35,6 +35,9 @@ weighing's σ at 2.5% of it, where the estimator stops publishing it (Justina, B
 BUSY_WAIT_S = 60.0
 """How long a gesture request is asked again while the controller is busy (the arm moving, a gesture running), s."""
 BUSY_RETRY_S = 0.5
+CUT_SHORT_RETRIES = 2
+"""Gestures asked again in a pass when one is cut short (the controller re-planned after a gap in the state
+stream: a stalled process on a loaded machine), before the pass is given up."""
 
 
 class RefusedError(Exception):
@@ -109,7 +112,19 @@ def take_calibration(client: StackClient, reference_kg: float, settle_s: float, 
 
 
 def _pass(client: StackClient, phase: str, mass: float, settle_s: float, append: bool) -> CalibrationResult:
-    """One gesture kept as (``append``: added to) the ``phase`` pass; RefusedError when the stack says no."""
+    """One gesture kept as (``append``: added to) the ``phase`` pass, asked again (up to CUT_SHORT_RETRIES times)
+    when one is cut short; RefusedError when the stack says no."""
+    for attempt in range(CUT_SHORT_RETRIES + 1):
+        result = _one_gesture(client, phase, mass, settle_s, append)
+        if result.ok or not result.cut_short or attempt == CUT_SHORT_RETRIES:
+            break
+        sys.stderr.write(f"{phase} pass: {result.error}; asking for another gesture\n")
+    if not result.ok:
+        raise RefusedError(f"the estimator took no {phase} pass: {result.error}")
+    return result
+
+
+def _one_gesture(client: StackClient, phase: str, mass: float, settle_s: float, append: bool) -> CalibrationResult:
     gesture = request_gesture(client, settle_s)
     duration = float(gesture.duration_s or 0.0) + settle_s
     request = CalibrationRequest(phase=phase, gesture_t0=gesture.t0, reference_kg=mass if mass > 0 else None,
@@ -122,8 +137,6 @@ def _pass(client: StackClient, phase: str, mass: float, settle_s: float, append:
             elapsed = time.monotonic() - started
             show(f"{phase} pass ({label}): gesture on joints {gesture.joints}, {elapsed:4.1f} s of ~{duration:.0f} s")
             time.sleep(POLL_S)
-    if not result.ok:
-        raise RefusedError(f"the estimator took no {phase} pass: {result.error}")
     return result
 
 

@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="fault injection, comma-separated NAME[:VALUE][@ID[+ID...]]: crc[:P], truncated[:P], "
                          "wrong_id[:P] (probability, default 1), late[:T] (5ms, 0.2s; default 100ms), silence, "
                          "overload; @ids aims a fault at those motors. Example: crc:0.1,late:50ms@3")
+    emulate.add_argument("--stdin", action="store_true",
+                         help="take commands on stdin, one a line, each answered on stdout: `mass KG` puts KG in "
+                         "the gripper (0 releases it); the end of stdin stops the emulator")
     return parser
 
 
@@ -392,6 +395,7 @@ def _deployment(args: argparse.Namespace) -> DeploymentConfig:
 def _demo(args: argparse.Namespace) -> int:
     from armscale.deploy.client import StackUnavailableError
     from armscale.deploy.demo import DemoOptions, DemoRefusedError, on_a_port_of_its_own, run_demo
+    from armscale.deploy.emulated_bus import EmulatedBusError
     from armscale.shared.zenoh_session import ZenohUnavailableError
 
     if not 0.0 <= args.mass <= 100.0 or not math.isfinite(args.mass):
@@ -420,6 +424,9 @@ def _demo(args: argparse.Namespace) -> int:
     except DemoRefusedError as e:
         sys.stderr.write(f"armscale demo: {e}\n")
         return EXIT_REJECTED
+    except EmulatedBusError as e:
+        sys.stderr.write(f"armscale demo: the emulated bus failed: {e}\n")
+        return 1
     sys.stdout.write(_human_summary(summary) + f"\n  plot            {args.plot}\n"
                      + (f"  recording       {args.record}\n" if args.record else ""))
     if args.json:
@@ -493,7 +500,7 @@ def _emulate(args: argparse.Namespace) -> int:
         # A reply waits for its wire time and then needs the GIL back; the physics thread would keep it up to the
         # 5 ms switch interval, longer than a reply's timeout at these baud rates.
         sys.setswitchinterval(1e-4)
-    return serve_until_signal(emulator)
+    return serve_until_signal(emulator, commands=sys.stdin if args.stdin else None)
 
 
 def _client_command(args: argparse.Namespace) -> int:

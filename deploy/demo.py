@@ -22,9 +22,9 @@ import zenoh
 
 from armscale.deploy.client import SERVICES, StackClient
 from armscale.deploy.config import DeploymentConfig
+from armscale.deploy.emulated_bus import EmulatedBus
 from armscale.deploy.simulate_summary import Trace, summarize
 from armscale.deploy.supervisor import Supervisor
-from armscale.gateway.sim.actuators import ActuatorConfig
 from armscale.shared.keys import Keys
 from armscale.shared.profiles import load_profile, load_robot
 from armscale.shared.schemas.codec import DecodeError, decode
@@ -66,35 +66,58 @@ class DemoOptions:
     names, so that a demo's result never depends on one some earlier run left."""
 
 
+STREAMS: dict[str, type] = {
+    "joint": JointState, "state": StateEstimate, "mass": MassEstimate, "desired": TorqueCommand, "report": MassReport,
+}
+"""What the demo records, by name, and the message each carries."""
+
+
 @dataclass
 class _Recorder:
-    """Collects the streams from Zenoh callbacks (append only, no Zenoh calls, no blocking)."""
+    """Collects the streams' payloads from Zenoh callbacks, undecoded (append only, no Zenoh calls, no blocking).
+
+    Undecoded because bytes are no work for the garbage collector: decoded messages (a model and its lists
+    each, five streams at 250 Hz) grew to millions of tracked objects in a calibrated demo, and full
+    collections of them took 0.2-1.4 s. This process also hosts the stack's router and the supervisor,
+    and the stack's traffic paused with them (a 0.74 s gap in ``estimate/state`` during a 1.38 s collection).
+    """
 
     n: int
     lock: threading.Lock = field(default_factory=threading.Lock)
-    joint: list[JointState] = field(default_factory=list)
-    state: dict[int, StateEstimate] = field(default_factory=dict)
-    mass: dict[int, MassEstimate] = field(default_factory=dict)
-    desired: dict[int, TorqueCommand] = field(default_factory=dict)
-    """Commands by the seq of the sample they answer."""
-    report: MassReport | None = None
+    payloads: dict[str, list[bytes]] = field(default_factory=lambda: {name: [] for name in STREAMS})
 
-    def on(self, cls: type, store: str):
+    def on(self, stream: str):
+        payloads = self.payloads[stream]
+
         def callback(sample) -> None:
-            try:
-                message = decode(bytes(sample.payload.to_bytes()), cls, self.n)
-            except DecodeError:
-                return
+            data = bytes(sample.payload.to_bytes())
             with self.lock:
-                target = getattr(self, store)
-                if isinstance(target, list):
-                    target.append(message)
-                elif isinstance(target, dict):
-                    target[message.answers_seq if isinstance(message, TorqueCommand) else message.seq] = message
-                else:
-                    setattr(self, store, message)
+                payloads.append(data)
 
         return callback
+
+    def latest(self, stream: str):
+        """The newest decodable message of ``stream``, or None."""
+        with self.lock:
+            recent = self.payloads[stream][-8:]
+        for data in reversed(recent):
+            try:
+                return decode(data, STREAMS[stream], self.n)
+            except DecodeError:
+                continue
+        return None
+
+    def decoded(self, stream: str) -> list:
+        """Every decodable message of ``stream``, in arrival order (an undecodable one is left out)."""
+        with self.lock:
+            payloads = list(self.payloads[stream])
+        messages = []
+        for data in payloads:
+            try:
+                messages.append(decode(data, STREAMS[stream], self.n))
+            except DecodeError:
+                continue
+        return messages
 
 
 def on_a_port_of_its_own(config: DeploymentConfig) -> DeploymentConfig:
@@ -127,12 +150,10 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
     with ExitStack() as stack:
         if options.gateway == "dynamixel":
             from armscale.gateway.dynamixel.config import JointConfig
-            from armscale.gateway.emulator import DEFAULT_MODELS, DynamixelEmulator
+            from armscale.gateway.emulator import DEFAULT_MODELS
 
-            emulator = stack.enter_context(DynamixelEmulator(
-                config.robot, options.mass_kg, held_until_torque=True, seed=config.gateway.plant.seed,
-                actuators=ActuatorConfig(set=options.actuators, seed=config.gateway.plant.seed),
-            ))
+            emulator = stack.enter_context(EmulatedBus(config.robot, options.mass_kg, options.actuators,
+                                                       config.gateway.plant.seed))
             config.gateway.kind = "dynamixel"
             config.gateway.dynamixel.port = emulator.port_path
             config.gateway.dynamixel.joints = [
@@ -157,11 +178,11 @@ def _drive(stack: ExitStack, config: DeploymentConfig, goal: list[float], keys: 
     client = StackClient(session, config.robot)
     client.wait_for(SERVICES, timeout_s=30.0)
     subscribers = [
-        session.declare_subscriber(keys.joint_state, recorder.on(JointState, "joint")),
-        session.declare_subscriber(keys.estimate_state, recorder.on(StateEstimate, "state")),
-        session.declare_subscriber(keys.estimate_mass, recorder.on(MassEstimate, "mass")),
-        session.declare_subscriber(keys.torque_command, recorder.on(TorqueCommand, "desired")),
-        session.declare_subscriber(keys.mass, recorder.on(MassReport, "report")),
+        session.declare_subscriber(keys.joint_state, recorder.on("joint")),
+        session.declare_subscriber(keys.estimate_state, recorder.on("state")),
+        session.declare_subscriber(keys.estimate_mass, recorder.on("mass")),
+        session.declare_subscriber(keys.torque_command, recorder.on("desired")),
+        session.declare_subscriber(keys.mass, recorder.on("report")),
     ]
     client.put_goal(list(goal))
     weighed_after = 0.0
@@ -229,9 +250,7 @@ def _watch(recorder: _Recorder, options: DemoOptions, after_stamp: float = 0.0) 
     settled_since: float | None = None
     while time.monotonic() < deadline:
         time.sleep(0.25)
-        with recorder.lock:
-            report = recorder.report
-            joint = recorder.joint[-1] if recorder.joint else None
+        report, joint = recorder.latest("report"), recorder.latest("joint")
         if report is None or joint is None or report.stamp < after_stamp:
             continue
         if options.live:
@@ -276,9 +295,10 @@ def calibrated_weighing(client: StackClient, options: DemoOptions,
 
 
 def _trace(recorder: _Recorder) -> Trace:
-    with recorder.lock:
-        joints = list(recorder.joint)
-        states, masses, desired = dict(recorder.state), dict(recorder.mass), dict(recorder.desired)
+    joints: list[JointState] = recorder.decoded("joint")
+    states = {m.seq: m for m in recorder.decoded("state")}
+    masses = {m.seq: m for m in recorder.decoded("mass")}
+    desired = {m.answers_seq: m for m in recorder.decoded("desired")}  # by the sample each answers
     # The demo stops listening while the gateway still publishes: the last samples have no estimate yet.
     while joints and joints[-1].seq not in masses:
         joints.pop()

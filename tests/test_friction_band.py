@@ -147,3 +147,24 @@ def test_friction_bounds_the_servos_cannot_have_are_one_line_and_exit_2(args, me
     assert main(["simulate", "--duration", "1", *args]) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_weighing_gesture_forgets_the_rest_before_it(justina):
+    """The object to weigh is in hand when the gesture is asked for; the rest before may have held another (a
+    calibration's empty pass, an object swapped at rest, where no grasp shows): an intersection with those blocks
+    excluded the true mass on the emulated bus (0-0.10 kg for 0.25)."""
+    from armscale.services.estimator.config import EstimatorConfig
+    from armscale.services.estimator.stream import profile_estimator
+    from armscale.shared.gesture import GestureConfig, WeighingGesture
+    from armscale.shared.joint_sample import JointSample
+
+    profile, robot = justina
+    estimator = profile_estimator(profile, robot, EstimatorConfig(friction=FrictionBoundsConfig(model="m6")), 1 / H)
+    q, empty = _holding_torque(justina, 0.0, np.zeros(7))
+    estimator.reset(JointSample(0.0, 0, q, empty))
+    for k in range(1, round(1.0 / H)):
+        estimator.update(JointSample(k * H, k, q, empty))
+    assert estimator.band is not None and estimator.band.bounds is not None
+    assert estimator.band.bounds.high_kg < 0.25  # the empty arm's rest: 0.25 kg is not possible
+    estimator.start_gesture(WeighingGesture(GestureConfig(), robot, q, [3, 5], 1.0))
+    assert estimator.band.bounds is None

@@ -7,7 +7,9 @@ The motors behave as the ROBOTIS e-Manual describes (X-series / MX(2.0) control 
 Protocol 2.0); each module documents its part:
 
 * :mod:`~armscale.gateway.emulator.server`: :class:`DynamixelEmulator` (the pty, the bus thread, the
-  physics thread, Return Delay Time) and :func:`serve_until_signal`, the command's loop;
+  physics thread, Return Delay Time);
+* :mod:`~armscale.gateway.emulator.command`: :func:`serve_until_signal`, the command's loop, and the
+  commands it takes on stdin (`mass KG`);
 * :mod:`~armscale.gateway.emulator.instructions`: the instructions the motors answer, and Status
   Return Level;
 * :mod:`~armscale.gateway.emulator.motor`: one motor's control table, its write checks, Bus Watchdog
@@ -17,8 +19,9 @@ Protocol 2.0); each module documents its part:
 * :mod:`~armscale.gateway.emulator.faults`: fault injection (:class:`FaultConfig`, the ``--faults`` syntax).
 """
 
+from armscale.gateway.emulator.command import serve_until_signal
 from armscale.gateway.emulator.faults import FAULT_NAMES, FaultConfig
-from armscale.gateway.emulator.server import DEFAULT_MODELS, DynamixelEmulator, serve_until_signal
+from armscale.gateway.emulator.server import DEFAULT_MODELS, DynamixelEmulator
 
 __all__ = [
     "DEFAULT_MODELS",

@@ -18,14 +18,10 @@ import math
 import os
 import random
 import select
-import signal
-import sys
 import threading
 import time
 import tty
 from collections.abc import Mapping, Sequence
-from types import FrameType
-from typing import TextIO
 
 import numpy as np
 
@@ -425,25 +421,3 @@ class DynamixelEmulator:
             else:
                 self._sample = self.plant.step(joint_torques(self.plant, self.motors, self._hold_kp, self._hold_kd))
             write_present(self.plant, self.motors, self._sample)
-
-
-def serve_until_signal(emulator: DynamixelEmulator, out: TextIO = sys.stdout) -> int:
-    """Start ``emulator``, print ``pty /dev/pts/N`` on ``out`` and serve until SIGINT or SIGTERM."""
-    stop = threading.Event()
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with emulator:
-            out.write(f"pty {emulator.port_path}\n")
-            out.flush()
-            while not stop.wait(0.5):
-                pass
-            log.info("stopping: %d packets received, %d replies sent", emulator.packets_received,
-                     emulator.replies_sent)
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-    return 0

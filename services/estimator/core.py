@@ -144,6 +144,11 @@ class MassEstimator:
         if self.weighing is None:
             raise ValueError("the weighing gesture needs [estimator.friction] model: the friction it weighs with")
         self.weighing.start(gesture)
+        if self.band is not None:
+            # A gesture is asked for with the object to weigh in hand; the rest before it may have held another
+            # (a calibration's empty pass, an object swapped at rest, where no grasp shows). Those blocks in the
+            # intersection gave 0-0.10 kg for 0.25 after a calibration on the emulated bus.
+            self.band.reset()
 
     @property
     def gesture_equations(self) -> list[WindowEquation] | None:

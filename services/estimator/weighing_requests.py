@@ -128,7 +128,8 @@ class WeighingRequests:
             if self._gesture is not None and self._gesture.t0 == plan.t0:
                 self._weighing_of_estimator().abort()
                 self._gesture = None
-                self._end_wait_for(plan.t0, "the gesture was cut short (a new goal, or the state stream resumed)")
+                self._end_wait_for(plan.t0, "the gesture was cut short (a new goal, or the state stream resumed)",
+                                   cut_short=True)
             return
         try:
             gesture = WeighingGesture(plan.config, self.robot, plan.q0, plan.joints, plan.t0)
@@ -239,14 +240,14 @@ class WeighingRequests:
             robot=self.robot_name, phase=request.phase, ok=True, windows=len(taken.equations),
             weighed_kg=weighed, joints=taken.joints))
 
-    def _end_wait_for(self, t0: float | None, error: str) -> None:
+    def _end_wait_for(self, t0: float | None, error: str, cut_short: bool = False) -> None:
         waiting = self._waiting
         if waiting is None or waiting.request.gesture_t0 != t0:
             return
         self._waiting = None
         self.log.warning("calibration: %s pass not taken: %s", waiting.request.phase, error)
         self._reply(waiting.query, CalibrationResult(robot=self.robot_name, phase=waiting.request.phase, ok=False,
-                                                     error=error[:512]))
+                                                     error=error[:512], cut_short=cut_short))
 
     def _start_fit(self, query: zenoh.Query) -> None:
         """Fit both passes on the worker (0.05-0.5 s: too long for the loop); :meth:`_take_fit` answers ``query``."""

@@ -106,6 +106,10 @@ class CalibrationResult(WireMessage):
     phase: CalibrationPhase | None = Field(description="The request's phase; null when it could not be decoded.")
     ok: bool = Field(description="Whether the step was done.")
     error: str = Field(default="", max_length=512, description="Why not, when ok is false.")
+    cut_short: bool = Field(
+        default=False, description="Not ok because the pass's gesture was aborted before its end (a new goal, the "
+        "state stream resuming after a gap): nothing is wrong with the request, and another gesture may succeed.",
+    )
     windows: int = Field(default=0, ge=0, description="Plateau windows: of the pass so far, or fitted over both.")
     weighed_kg: float | None = Field(
         default=None, ge=0, le=100, description="A pass: what its gesture weighed, with the calibration in force, kg."
