@@ -13,11 +13,11 @@ to where someone sent it in an earlier run. Without a router (peer mode) nothing
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import zenoh
 
+from armscale.shared.files import write_atomically
 from armscale.shared.schemas.codec import DecodeError, decode, encode
 from armscale.shared.schemas.requests import Goal
 
@@ -47,7 +47,4 @@ class GoalMemory:
         """Replace the stored goal; a SIGKILL mid-way leaves the old file or the new one, never half of one."""
         if self.path is None:
             return
-        self.path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-        partial = self.path.with_suffix(".partial")
-        partial.write_bytes(encode(goal))
-        os.replace(partial, self.path)
+        write_atomically(self.path, encode(goal), folder_mode=0o700)

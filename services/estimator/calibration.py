@@ -18,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from armscale.services.estimator.weighing import ServoCorrection
+from armscale.shared.files import write_atomically
 
 
 class CalibrationData(BaseModel):
@@ -71,10 +72,7 @@ class CalibrationData(BaseModel):
                                np.array(self.gain_scale_correlation), self.rms_residual_nm, self.windows)
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = path.with_name(path.name + ".tmp")
-        temporary.write_text(self.model_dump_json(indent=1))
-        temporary.replace(path)  # atomic: a crash mid-write leaves the old calibration, never half a file
+        write_atomically(path, self.model_dump_json(indent=1))
 
     @classmethod
     def load(cls, path: Path) -> CalibrationData:

@@ -28,6 +28,7 @@ import numpy as np
 import pinocchio as pin
 from pydantic import BaseModel, ConfigDict, Field
 
+from armscale.shared.files import write_atomically
 from armscale.shared.payload import GraspPoint
 from armscale.shared.robot_model import RobotModel
 
@@ -64,10 +65,7 @@ class TareData(BaseModel):
     taken_utc: str = Field(min_length=1, max_length=40, description="When it was taken (ISO 8601, UTC).")
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        temporary = path.with_name(path.name + ".tmp")
-        temporary.write_text(self.model_dump_json(indent=1))
-        temporary.replace(path)  # atomic: a crash mid-write leaves the old tare, never half a file
+        write_atomically(path, self.model_dump_json(indent=1))
 
     @classmethod
     def load(cls, path: Path) -> TareData:
