@@ -14,6 +14,10 @@ Columns, one row per run:
 * ``watchdog``: how often the motors' Bus Watchdog stopped the arm (the gateway's re-arms: a stalled bus or
   gateway, on the ``dynamixel`` rows), ``cut short``: gestures asked again after a gap in the state stream;
 * ``wall s``: the demo's wall time; ``load``: the 1-minute load average when it ended.
+
+``--realtime`` runs each demo with the deployment's ``[realtime]`` priorities (REALTIME: the ones
+deploy/justina_sim.toml suggests; the emulated bus takes the gateway's), as on a robot whose computer also runs
+other work; it needs CAP_SYS_NICE.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ from armscale.deploy.demo import on_a_port_of_its_own
 
 MASSES = (0.1, 0.25, 0.5)
 REFERENCE_KG = 0.25
+REALTIME = {"gateway": 80, "estimator": 70, "controller": 70, "supervisor": 60, "reporter": 50}
+"""SCHED_FIFO priority per process with ``--realtime``."""
 COLUMNS = [
     Column("gateway", "gateway"), Column("mass_kg", "mass kg", ".2f"), Column("seed", "seed"),
     Column("state", "state"), Column("reason", "reason"), Column("error_pct", "error %", "+.2f"),
@@ -45,10 +51,12 @@ COLUMNS = [
 ]
 
 
-def run_one(gateway: str, mass: float, seed: int, folder: Path) -> dict[str, Any]:
+def run_one(gateway: str, mass: float, seed: int, folder: Path, realtime: bool) -> dict[str, Any]:
     """One calibrated demo as a user runs it, on a deployment file of its own (its port, its seed)."""
     data = on_a_port_of_its_own(DeploymentConfig()).model_dump(mode="json")
     data["gateway"]["plant"]["seed"] = seed
+    if realtime:
+        data["realtime"] = {process: {"priority": priority} for process, priority in REALTIME.items()}
     config = folder / f"{gateway}-{mass}-{seed}.json"
     config.write_text(json.dumps(data))
     command = [sys.executable, "-m", "armscale.deploy.cli", "demo", "--config", str(config), "--gateway", gateway,
@@ -82,6 +90,7 @@ def main() -> None:
     parser.add_argument("--gateways", nargs="+", default=["sim", "dynamixel"], choices=["sim", "dynamixel"])
     parser.add_argument("--masses", nargs="+", type=float, default=list(MASSES))
     parser.add_argument("--seeds", type=int, default=2, help="seeds 0..N-1 per mass (default 2)")
+    parser.add_argument("--realtime", action="store_true", help="the deployment's [realtime] priorities (REALTIME)")
     parser.add_argument("--json", action="store_true", help="print a JSON list of rows instead of a table")
     args = parser.parse_args()
 
@@ -92,10 +101,11 @@ def main() -> None:
         for number, (gateway, mass, seed) in enumerate(jobs, 1):
             print(f"[{number}/{len(jobs)}] {gateway} gateway, {mass:g} kg, seed {seed} "
                   f"({time.perf_counter() - started:.0f} s so far)...", file=sys.stderr)
-            rows.append(run_one(gateway, mass, seed, Path(folder)))
+            rows.append(run_one(gateway, mass, seed, Path(folder), args.realtime))
     settled = [r for r in rows if r["state"] == "settled"]
     worst = max((abs(r["error_pct"]) for r in settled), default=None)
-    title = (f"Justina on m6 servos, calibrated with {REFERENCE_KG:g} kg, whole stack in real time: "
+    title = (f"Justina on m6 servos, calibrated with {REFERENCE_KG:g} kg, whole stack in real time"
+             f"{' (SCHED_FIFO)' if args.realtime else ''}: "
              f"{len(settled)}/{len(rows)} settled, worst |error| {'-' if worst is None else f'{worst:.2f}'}% "
              f"({time.perf_counter() - started:.0f} s)")
     emit(rows, COLUMNS, args.json, title)

@@ -237,6 +237,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="fault injection, comma-separated NAME[:VALUE][@ID[+ID...]]: crc[:P], truncated[:P], "
                          "wrong_id[:P] (probability, default 1), late[:T] (5ms, 0.2s; default 100ms), silence, "
                          "overload; @ids aims a fault at those motors. Example: crc:0.1,late:50ms@3")
+    emulate.add_argument("--realtime", type=int, default=None, metavar="PRIORITY",
+                         help="run the bus under SCHED_FIFO at PRIORITY (1-98), as hardware that never waits for a "
+                         "CPU (needs CAP_SYS_NICE; one warning without)")
     emulate.add_argument("--stdin", action="store_true",
                          help="take commands on stdin, one a line, each answered on stdout: `mass KG` puts KG in "
                          "the gripper (0 releases it); the end of stdin stops the emulator")
@@ -474,6 +477,7 @@ def _gateway(args: argparse.Namespace) -> int:
 def _emulate(args: argparse.Namespace) -> int:
     from armscale.gateway.emulator import DynamixelEmulator, FaultConfig, serve_until_signal
     from armscale.gateway.sim.actuators import ActuatorConfig
+    from armscale.shared.realtime import RealtimeConfig, apply_realtime
     from armscale.shared.service import configure_logging
 
     if not 0.0 <= args.mass <= 100.0 or not math.isfinite(args.mass):
@@ -495,7 +499,10 @@ def _emulate(args: argparse.Namespace) -> int:
         raise UsageError(_describe(e)) from e
     except (ProfileError, RobotModelError, ValueError) as e:
         raise UsageError(str(e)) from e
-    configure_logging("emulator")
+    if args.realtime is not None and not 1 <= args.realtime <= 98:
+        raise UsageError(f"--realtime must be a priority within 1-98, got {args.realtime}")
+    log = configure_logging("emulator")
+    apply_realtime(None if args.realtime is None else RealtimeConfig(priority=args.realtime), log)
     if args.wire_time:
         # A reply waits for its wire time and then needs the GIL back; the physics thread would keep it up to the
         # 5 ms switch interval, longer than a reply's timeout at these baud rates.

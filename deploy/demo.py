@@ -152,8 +152,12 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
             from armscale.gateway.dynamixel.config import JointConfig
             from armscale.gateway.emulator import DEFAULT_MODELS
 
-            emulator = stack.enter_context(EmulatedBus(config.robot, options.mass_kg, options.actuators,
-                                                       config.gateway.plant.seed))
+            # A deployment that schedules its gateway in real time gets a bus that is not starved either.
+            gateway_realtime = config.realtime.get("gateway")
+            emulator = stack.enter_context(EmulatedBus(
+                config.robot, options.mass_kg, options.actuators, config.gateway.plant.seed,
+                None if gateway_realtime is None else gateway_realtime.priority,
+            ))
             config.gateway.kind = "dynamixel"
             config.gateway.dynamixel.port = emulator.port_path
             config.gateway.dynamixel.joints = [

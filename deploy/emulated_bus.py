@@ -36,12 +36,13 @@ class EmulatedBus:
         mass_kg: object in the gripper at start, kg.
         actuators: ``ideal`` or a BAM friction model (``m1`` … ``m6``) on the profile's servos.
         seed: the plant's seed (encoder and current noise, torque constants).
+        priority: SCHED_FIFO priority of the bus (hardware never waits for a CPU); None: the normal scheduler.
     """
 
-    def __init__(self, robot: str, mass_kg: float, actuators: str, seed: int) -> None:
+    def __init__(self, robot: str, mass_kg: float, actuators: str, seed: int, priority: int | None = None) -> None:
         self.command = [sys.executable, "-m", "armscale.deploy.cli", "emulate", "dynamixel", "--robot", robot,
                         "--mass", repr(float(mass_kg)), "--actuators", actuators, "--seed", str(seed),
-                        "--held", "--stdin"]
+                        "--held", "--stdin", *([] if priority is None else ["--realtime", str(priority)])]
         self._process: subprocess.Popen[str] | None = None
         self._lines: queue.Queue[str | None] = queue.Queue()
         self._lock = threading.Lock()
