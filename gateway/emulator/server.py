@@ -46,6 +46,10 @@ DEFAULT_MODELS: dict[str, tuple[str, ...]] = {
 
 DEFAULT_FIRMWARE_VERSION = 48
 DEFAULT_ZERO_COUNTS = 2048
+PHYSICS_RATE_HZ = 1000.0
+"""The arm's physics and the motors' present registers advance at this rate: a servo refreshes them far faster than
+a master reads them. At the master's own 250 Hz the two clocks beat: each reading was 0-4 ms old, at random, and
+now and then the same state twice."""
 STALE_INPUT_S = 0.1
 """Bytes of an incomplete packet older than this are dropped (the master gave up on them)."""
 SPIN_S = 200e-6
@@ -138,8 +142,10 @@ class DynamixelEmulator:
         if plant_config is not None and actuators is not None:
             raise ValueError("give the actuators inside plant_config, or plant_config=None")
         if plant_config is None:
-            plant_config = profile_plant_config(self.profile, PlantConfig(actuators=actuators or ActuatorConfig()),
-                                                seed=seed)
+            plant_config = profile_plant_config(
+                self.profile, PlantConfig(sample_rate_hz=PHYSICS_RATE_HZ, actuators=actuators or ActuatorConfig()),
+                seed=seed,
+            )
         self.plant = SimulatedArm(robot, self.profile.payload(mass_kg), plant_config)
         self._sample = self.plant.reset(q0)
         self._hold_kp, self._hold_kd = hold_gains(self.plant.robot, q0)
