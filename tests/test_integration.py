@@ -322,6 +322,17 @@ def test_demo_on_the_emulated_dynamixel_bus_is_accurate_and_replays(tmp_path):
     assert abs(replayed["estimated_mass_kg"] - live) <= 0.005 * live, replayed
 
 
+def test_a_calibrated_demo_on_emulated_m6_servos_weighs_within_3_percent():
+    """``armscale demo --gateway dynamixel --actuators m6 --calibrate 0.25``: the bus (in a process of its own)
+    has BAM's m6 friction and torque constants up to 10% off; the calibration's two passes on it, then the
+    gesture weighs 0.25 kg, and the report is settled within 3%, with bounds that hold the mass."""
+    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", actuators="m6",
+                                                              calibrate_kg=0.25, live=False))
+    assert summary["report_state"] == "settled" and summary["final_reason"] == "weighed", summary
+    assert abs(summary["error_pct"]) <= 3.0, summary
+    assert summary["low_kg"] <= 0.25 <= summary["high_kg"], summary
+
+
 def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_mass():
     """The Dynamixel gateway on an emulated bus whose servos have BAM's m6 gearbox friction, torque constants
     off by up to 10% and Present Current's resolution: the live estimator bounds the mass with the friction
