@@ -92,6 +92,28 @@ def test_the_plateaus_weigh_the_payload_when_the_servos_are_known() -> None:
         weigher.weigh(equations[:1], ServoCorrection.uncalibrated(n, 0.10, 0.25))
 
 
+def test_windows_from_where_the_gateway_held_the_arm_to_their_plateaus_end_are_left_out() -> None:
+    """A gateway that stalled past the motors' Bus Watchdog restarts from zero torque and holds the arm itself for a
+    while (``safe_state`` not ``active``): from there to its plateau's end the sweep is not the plan's."""
+    params = [load_servo(name).friction("m6") for name in PROFILE.servos]
+    weigher = PlateauWeigher(ROBOT, GRASP, "m6", params, 1 / 250)
+    recording, gesture, _ = _gesture_on_the_plant(0.25, seed=1)
+    every = weigher.equations(recording, gesture, window_s=0.25)
+    first = gesture.plateaus[0]
+    t = np.array(recording.stamp_s) - gesture.t0
+    middle = 0.5 * (first.start_s + first.end_s)
+    held = (t >= middle) & (t < middle + 0.1)
+    recording.following[:] = list(~held)
+    kept = weigher.equations(recording, gesture, window_s=0.25)
+    dropped = {(e.plateau, e.index) for e in every} - {(e.plateau, e.index) for e in kept}
+    assert dropped and all(plateau == 0 for plateau, _ in dropped)
+    # The plateau's windows that end after the hold began go; those before it stay, as do the other plateaus'.
+    edges = np.linspace(first.start_s, first.end_s, int((first.end_s - first.start_s) // 0.25) + 1)
+    in_first = sorted(e.index for e in every if e.plateau == 0)
+    assert sorted(index for _, index in dropped) == [i for i in in_first if edges[i + 1] >= middle]
+    assert any(e.plateau == 0 for e in kept) and len(kept) == len(every) - len(dropped)
+
+
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object], object]:
     """A calibrated run (seed 4) at 0.1 kg, its calibration stored in a file."""

@@ -67,15 +67,17 @@ class GestureRecording:
     stamp_s: list[float]
     q: list[np.ndarray]
     u: list[np.ndarray]
+    following: list[bool]
 
     @classmethod
     def empty(cls) -> GestureRecording:
-        return cls([], [], [])
+        return cls([], [], [], [])
 
     def add(self, sample: JointSample) -> None:
         self.stamp_s.append(sample.stamp_s)
         self.q.append(np.asarray(sample.q, dtype=float))
         self.u.append(np.asarray(sample.tau_applied, dtype=float))
+        self.following.append(sample.following)
 
 
 @dataclass(frozen=True)
@@ -168,12 +170,20 @@ class PlateauWeigher:
         noise_q = np.std(positions - q, axis=0) * math.sqrt(span / (span - 3))
         typical = float(np.median(np.diff(t)))
         velocity_std = noise_q * math.sqrt(float(np.sum(savgol_coeffs(span, 2, deriv=1, delta=typical) ** 2)))
+        # Where the gateway held the arm itself (it stalled past the motors' Bus Watchdog, and restarted from zero
+        # torque under its start guard), the sweep is not the plan's steady slide from there to its plateau's end:
+        # those windows are left out too (a run on the emulated bus with one such stall read 0.1 kg 7% off, outside 2σ).
+        held = np.flatnonzero(~np.array(recording.following, dtype=bool))
         out = []
         for number, plateau in enumerate(gesture.plateaus):
             count = max(1, int((plateau.end_s - plateau.start_s) // window_s))
             edges = np.linspace(plateau.start_s, plateau.end_s, count + 1)
+            in_plateau = held[(t[held] >= plateau.start_s - window_s) & (t[held] <= plateau.end_s)]
+            held_from = t[in_plateau[0]] if in_plateau.size else math.inf
             for window, (start, end) in enumerate(itertools.pairwise(edges)):
                 index = np.flatnonzero((t >= start) & (t <= end))
+                if end >= held_from:
+                    continue
                 # A window with a gap in the samples (a stalled bus) is left out: what acted in it is not known.
                 if index.size >= 3 and np.max(np.diff(t[index])) <= MAX_GAP_PERIODS * typical:
                     out.append(self._equation(plateau.joint, plateau.direction, index, t, q, v, u,
