@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from armscale.deploy import calibrate_command, recording_commands, tare_command
+from armscale.deploy import calibrate_command, recording_commands, tare_command, weigh_command
 from armscale.deploy.config import DeploymentConfig
 from armscale.services.estimator.core import METHODS
 from armscale.shared.profiles import DEFAULT_ROBOT, ProfileError, load_profile, shipped_robots
@@ -188,6 +188,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     calibrate_command.add_arguments(calibrate)
     _client_options(calibrate)
+    weigh = commands.add_parser(
+        "weigh", help="make the weighing gesture now and print the mass it weighed (servos with friction)",
+        description="Asks the controller for the weighing gesture (armscale/<robot>/gesture; asked again while the "
+        "arm still moves to a goal), waits for it to end and for the mass report after it to settle, and prints "
+        "it. Exit 1 when the gesture is refused or the report does not settle (it says why).",
+    )
+    weigh_command.add_arguments(weigh)
+    _client_options(weigh)
     goal = commands.add_parser(
         "goal", help="move the arm of the running stack to a pose",
         description="Query armscale/<robot>/goal: the controller accepts the goal and moves there on a quintic "
@@ -525,6 +533,8 @@ def _client_command(args: argparse.Namespace) -> int:
             raise UsageError(f"goal values must be finite, got {args.q}")
     if args.command == "calibrate" and (problem := calibrate_command.bad_arguments(args)) is not None:
         raise UsageError(problem)
+    if args.command == "weigh" and (problem := weigh_command.bad_arguments(args)) is not None:
+        raise UsageError(problem)
     if args.command in ("goal", "payload") and not 0.0 < args.timeout <= 600.0:
         raise UsageError(f"--timeout must be in (0, 600] s, got {args.timeout}")
     # A person waits for the answer: with no router there, say so within about a second, not Zenoh's 5 s.
@@ -548,6 +558,8 @@ def _client_command(args: argparse.Namespace) -> int:
                 return tare_command.run(client, args)
             elif args.command == "calibrate":
                 return calibrate_command.run(client, args, sim_gateway=config.gateway.kind == "sim")
+            elif args.command == "weigh":
+                return weigh_command.run(client, args)
             elif args.command == "payload":
                 answer = client.send_payload(args.mass, args.com_offset, args.timeout)
                 if not answer.accepted:

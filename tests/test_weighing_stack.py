@@ -83,6 +83,15 @@ def test_calibrate_says_what_is_wrong_with_its_input_in_one_line_before_joining_
         assert done.returncode == 2 and line.startswith(f"armscale calibrate: {wrong}"), done
 
 
+def test_weigh_says_what_is_wrong_with_its_input_in_one_line_before_joining_zenoh():
+    for arguments, wrong in (("--settle", "-1"), "--settle"), (("--timeout", "0"), "--timeout"), \
+            (("--timeout", "nan"), "--timeout"):
+        done = subprocess.run([sys.executable, "-m", "armscale.deploy.cli", "weigh", *arguments, "--connect",
+                               f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=60)
+        (line,) = done.stderr.splitlines()
+        assert done.returncode == 2 and line.startswith(f"armscale weigh: {wrong}"), done
+
+
 def _scheduler(config: GestureConfig, friction_model: str = "m6") -> GestureScheduler:
     return GestureScheduler(config, ROBOT, PROFILE.grasp_point(), friction_model, logging.getLogger("test"))
 
@@ -159,8 +168,7 @@ def test_calibrate_then_a_gesture_weighs_within_3_percent_on_the_sim_gateway_wit
         fit = json.loads(done.stdout.splitlines()[-1])
         assert fit["ok"] and fit["path"] == str(stored) and stored.is_file()
         assert fit["joints"] and all(0.8 < fit["torque_gain"][j] < 1.2 for j in fit["joints"])
-        # Weighed with it, after a release and a grasp. (Another mass than the reference is not within 3% yet:
-        # 0.4 kg read -4.3% here, -4.9% in simulate, with a 0.25 kg calibration.)
+        # Weighed with it, after a release and a grasp.
         assert client.send_payload(0.0).accepted and client.send_payload(0.25).accepted
         gesture = request_gesture(client, 1.0)
         end = float(gesture.t0 or 0.0) + float(gesture.duration_s or 0.0)
@@ -168,3 +176,11 @@ def test_calibrate_then_a_gesture_weighs_within_3_percent_on_the_sim_gateway_wit
         assert report["estimate_reason"] == "weighed" and report["calibration"] == str(stored), report
         assert report["stamp"] - end < 3.0, report
         assert abs(report["mass_kg"] - 0.25) <= 0.03 * 0.25, report
+        # Another mass, weighed as a user asks for it: armscale weigh.
+        assert client.send_payload(0.4).accepted
+        done = subprocess.run([sys.executable, "-m", "armscale.deploy.cli", "weigh", "--json", "--connect",
+                               f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, (done.stdout, done.stderr[-2000:])
+        weighed = json.loads(done.stdout.splitlines()[-1])
+        assert weighed["state"] == "settled" and weighed["estimate_reason"] == "weighed", weighed
+        assert abs(weighed["mass_kg"] - 0.4) <= 0.03 * 0.4, weighed
