@@ -89,3 +89,43 @@ def children_on_normal() -> Iterator[None]:
     finally:
         with contextlib.suppress(PermissionError):  # clearing the flag needs CAP_SYS_NICE; kept, it only resets more
             os.sched_setscheduler(0, policy, param)
+
+
+class YieldingPriority:
+    """Lets the calling thread run a stretch of work one real-time priority below its own, and come back.
+
+    For work that must be done before the next sample but not before the loop has closed on this one: the
+    estimator's mass work, after it has put the controller's state. At equal SCHED_FIFO priorities that work
+    holds a core against the router and the controller that carry the state on (2 cores, and the gateway,
+    router, controller, reporter and observer all runnable within the same fraction of a millisecond); one
+    below, the kernel preempts it whenever one of them is runnable, and it fills the rest of the period.
+    A thread not under SCHED_FIFO or SCHED_RR (or already at the lowest priority) runs on as it is: lowering
+    a normal thread's niceness again would need a privilege it may not have.
+
+    Build it in the thread it is for (the one whose priority it changes: ``pid 0`` is the calling thread).
+    """
+
+    def __init__(self) -> None:
+        policy = os.sched_getscheduler(0)
+        own = os.sched_getparam(0).sched_priority
+        lowest = os.sched_get_priority_min(policy) if policy in (os.SCHED_FIFO, os.SCHED_RR) else own
+        self._own = os.sched_param(own)
+        self._below = os.sched_param(own - 1) if own > lowest else None
+        self.lowered = False
+
+    @property
+    def active(self) -> bool:
+        """Whether this thread has a real-time priority to step below."""
+        return self._below is not None
+
+    def lower(self) -> None:
+        """One priority below the thread's own, until :meth:`restore`."""
+        if self._below is not None and not self.lowered:
+            os.sched_setparam(0, self._below)
+            self.lowered = True
+
+    def restore(self) -> None:
+        """Back to the thread's own priority (permitted: the thread had it)."""
+        if self.lowered:
+            os.sched_setparam(0, self._own)
+            self.lowered = False

@@ -105,3 +105,51 @@ def test_a_real_time_supervisor_starts_its_services_on_the_normal_scheduler():
     thread.start()
     thread.join()
     assert seen == {"plain": os.SCHED_FIFO, "spawned": os.SCHED_OTHER, "after": os.SCHED_FIFO}
+
+
+def _in_a_thread(body) -> dict:
+    """``body(seen)`` in a thread of its own: a thread's priority is its own, this test process keeps its scheduling."""
+    import threading
+
+    seen: dict = {}
+    thread = threading.Thread(target=body, args=(seen,))
+    thread.start()
+    thread.join()
+    return seen
+
+
+@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
+def test_yielding_priority_steps_one_below_and_back_for_its_own_thread_only():
+    from armscale.shared.realtime import YieldingPriority
+
+    def loop_thread(seen: dict) -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
+        yielding = YieldingPriority()
+        seen["active"] = yielding.active
+        yielding.lower()
+        yielding.lower()  # once is once: a second lower() does not step further down
+        seen["lowered"] = os.sched_getparam(0).sched_priority
+        seen["process"] = os.sched_getparam(os.getpid()).sched_priority
+        yielding.restore()
+        seen["restored"] = os.sched_getparam(0).sched_priority
+
+    seen = _in_a_thread(loop_thread)
+    assert seen == {"active": True, "lowered": 39, "process": os.sched_getparam(0).sched_priority, "restored": 40}
+
+
+@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
+def test_yielding_priority_leaves_a_normal_or_lowest_priority_thread_as_it_is():
+    from armscale.shared.realtime import YieldingPriority
+
+    def at(policy: int, priority: int):
+        def body(seen: dict) -> None:
+            os.sched_setscheduler(0, policy, os.sched_param(priority))
+            yielding = YieldingPriority()
+            yielding.lower()
+            seen.update(active=yielding.active, priority=os.sched_getparam(0).sched_priority,
+                        policy=os.sched_getscheduler(0))
+            yielding.restore()
+        return body
+
+    assert _in_a_thread(at(os.SCHED_OTHER, 0)) == {"active": False, "priority": 0, "policy": os.SCHED_OTHER}
+    assert _in_a_thread(at(os.SCHED_FIFO, 1)) == {"active": False, "priority": 1, "policy": os.SCHED_FIFO}

@@ -205,7 +205,9 @@ class MassEstimator:
 
     def mass_step(self, sample: JointSample, state: ControlState) -> EstimatorTick:
         """The mass work on ``sample``, whose :meth:`state_step` gave ``state``: the SMO where it runs, q̂̇, stillness,
-        the method, the friction's bounds, and the payload held (and given to the next sample's EKF)."""
+        the method, the friction's bounds, and the payload held (and given to the next sample's EKF); the EKF's
+        covariance update first, which the state did not need."""
+        self.ekf.update_covariance()
         self._follow_tare_coverage(sample.q)
         if self.smo is not None:
             self.smo.update(sample.q, sample.tau_applied, self.h)

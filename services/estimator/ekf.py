@@ -77,13 +77,22 @@ class ExtendedKalmanFilter:
         self.R = np.eye(n) * config.measurement_noise
         self._p0_velocity = config.initial_velocity_variance
         self.x = np.zeros(2 * n)
-        self.P = np.eye(2 * n)
+        self._P = np.eye(2 * n)
+        self._covariance_pending = False
         self.F = np.eye(2 * n)
+        self._eye = np.eye(n)
         self.x_prior = self.x.copy()
-        self.P_prior = self.P.copy()
+        self.P_prior = self._P.copy()
         self.y = np.zeros(n)
         self.S = self.R.copy()
         self.K = np.zeros((2 * n, n))
+
+    @property
+    def P(self) -> np.ndarray:  # noqa: N802 (the filter's own name, as P_prior)
+        """The posterior covariance (2n, 2n), its update finished first if :meth:`update` left it pending."""
+        if self._covariance_pending:
+            self.update_covariance()
+        return self._P
 
     @property
     def q(self) -> np.ndarray:
@@ -96,7 +105,8 @@ class ExtendedKalmanFilter:
     def reset(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
         n = self.n
         self.x = np.concatenate([q, np.zeros(n) if v is None else v]).astype(float)
-        self.P = np.diag(np.concatenate([np.diag(self.R), np.full(n, self._p0_velocity)]))
+        self._P = np.diag(np.concatenate([np.diag(self.R), np.full(n, self._p0_velocity)]))
+        self._covariance_pending = False
 
     def predict(self, tau: np.ndarray) -> None:
         """Propagate over one sample with ``tau`` (n,) N·m applied."""
@@ -106,12 +116,21 @@ class ExtendedKalmanFilter:
         da_dq, da_dv, _ = self.robot.forward_dynamics_derivatives(q, v, tau)
         v_next = v + h * a
         self.x_prior = np.concatenate([self.robot.integrate(q, h * v_next), v_next])
-        eye = np.eye(n)
-        self.F = np.block([[eye + h * h * da_dq, h * eye + h * h * da_dv], [h * da_dq, eye + h * da_dv]])
-        self.P_prior = self.F @ self.P @ self.F.T + self.Q
+        eye, F = self._eye, self.F
+        # In place, block by block (np.block cost a fifth of the step): the same sums, the same digits.
+        F[:n, :n] = eye + h * h * da_dq
+        F[:n, n:] = h * eye + h * h * da_dv
+        F[n:, :n] = h * da_dq
+        F[n:, n:] = eye + h * da_dv
+        self.P_prior = F @ self.P @ F.T + self.Q
 
     def update(self, z: np.ndarray) -> None:
-        """Correct with measured positions ``z`` (n,) rad."""
+        """Correct the state with measured positions ``z`` (n,) rad.
+
+        The covariance's update is left pending: :meth:`update_covariance` does it, and reading ``P`` or the next
+        :meth:`predict` does it first if it is still pending. A service calls it after putting the state, so that
+        the controller does not wait for it.
+        """
         n = self.n
         self.y = self.robot.difference(self.x_prior[:n], z)
         self.S = self.P_prior[:n, :n] + self.R
@@ -119,7 +138,15 @@ class ExtendedKalmanFilter:
         correction = self.K @ self.y
         self.x = np.concatenate([self.robot.integrate(self.x_prior[:n], correction[:n]),
                                  self.x_prior[n:] + correction[n:]])
+        self._covariance_pending = True
+
+    def update_covariance(self) -> None:
+        """The posterior covariance of the last :meth:`update` (nothing if it is done already)."""
+        if not self._covariance_pending:
+            return
+        n = self.n
         # Joseph form: stays symmetric positive definite under rounding, where (I − KH)P does not.
         i_kh = np.eye(2 * n)
         i_kh[:, :n] -= self.K
-        self.P = i_kh @ self.P_prior @ i_kh.T + self.K @ self.R @ self.K.T
+        self._P = i_kh @ self.P_prior @ i_kh.T + self.K @ self.R @ self.K.T
+        self._covariance_pending = False

@@ -2,9 +2,10 @@
 
 Publishes ``estimate/state`` (for the controller) and ``estimate/mass`` (for the reporter) for
 every sample, the state as soon as the EKF has it and the mass after the mass work (core.py), so that the
-control loop never waits for the least squares. A gap in the sample sequence longer than
-stream.RESET_GAP_SAMPLES, or a sequence that goes backwards (the gateway restarted), re-initialises the
-estimator from the next sample.
+control loop never waits for the least squares; under a real-time priority the mass work runs one below it
+(shared/realtime.py ``YieldingPriority``), so that it does not hold a core the loop wants either. A gap in
+the sample sequence longer than stream.RESET_GAP_SAMPLES, or a sequence that goes backwards (the gateway
+restarted), re-initialises the estimator from the next sample.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from armscale.services.estimator.tare import TareData
 from armscale.services.estimator.tick import ControlState, EstimatorTick
 from armscale.services.estimator.weighing_requests import WeighingRequests
 from armscale.shared.heartbeat import HeartbeatPublisher
+from armscale.shared.realtime import YieldingPriority
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from armscale.shared.schemas.estimate import STATE_NAME_MAX, StateEstimate
 from armscale.shared.schemas.gesture import CalibrationRequest, GesturePlan
@@ -94,6 +96,8 @@ class EstimatorService:
                                          process.calibration_path(profile.name), context.keys.calibrate, self.log)
         self._tare_query: zenoh.Query | None = None
         self._tare_samples_left = 0
+        # Built here, in the thread that runs the loop, after deploy/process.py gave it its priority.
+        self.mass_priority = YieldingPriority()
         self._load_tare()
 
     def run(self, stop: StopFlag) -> int:
@@ -148,11 +152,14 @@ class EstimatorService:
                 self.rejects.reject(item[0], e)
                 continue
             last_sample_at = time.monotonic()
-            tick = self._step(message, state_pub)
-            tare_name = self.tare_name  # the tare this tick was weighed with, before a tare ending now replaces it
-            self._advance_tare()
-            mass_pub.put(encode(tick.mass_estimate(message.seq, self.config.method, tare_name,
-                                                   self.weighing.calibration)))
+            try:
+                tick = self._step(message, state_pub)
+                tare_name = self.tare_name  # the tare this tick was weighed with, before a tare ending now replaces it
+                self._advance_tare()
+                mass_pub.put(encode(tick.mass_estimate(message.seq, self.config.method, tare_name,
+                                                       self.weighing.calibration)))
+            finally:
+                self.mass_priority.restore()
 
     def _poll_weighing(self, calibrate_queries: zenoh.Queryable, plans: zenoh.Subscriber) -> None:
         """Calibration requests first, then gesture plans: a pass asked for before its gesture was planned finds
@@ -280,12 +287,15 @@ class EstimatorService:
         self._tare_query = None
 
     def _step(self, message: JointState, state_pub: zenoh.Publisher) -> EstimatorTick:
-        """Put ``estimate/state`` for ``message`` as soon as the EKF has it, then do the mass work."""
+        """Put ``estimate/state`` for ``message`` as soon as the EKF has it, then do the mass work, one real-time
+        priority below the loop's (shared/realtime.py: it yields a core to the router and the controller carrying
+        the state on; the loop restores the priority once the mass is put)."""
 
         def publish(state: ControlState) -> None:
             state_pub.put(encode(StateEstimate(
                 stamp=message.stamp, seq=message.seq, q=state.q.tolist(), dq=state.v.tolist(),
                 payload_mass_kg=state.payload_kg,
             )))
+            self.mass_priority.lower()
 
         return self.stream.step(message, publish)
