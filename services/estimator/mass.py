@@ -238,6 +238,7 @@ class RecursiveMassLeastSquares:
     def reset(self) -> None:
         self._sums.reset()
         self._blocks: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=self.max_blocks)
+        self._stacked: tuple[np.ndarray, np.ndarray] | None = None
         self._block_stats: tuple[float, float, float, float] | None = None
 
     def set_direction(self, direction: np.ndarray) -> None:
@@ -269,6 +270,7 @@ class RecursiveMassLeastSquares:
             return None
         block_A, block_b = self._sums.take_block()
         self._blocks.append((block_A, block_b))
+        self._stacked = None
         self._block_stats = None
         return float(self.direction @ block_b) / block_yy
 
@@ -279,8 +281,11 @@ class RecursiveMassLeastSquares:
                 self._block_stats = (0.0, 0.0, 0.0, 0.0)
             else:
                 w = self.direction
-                yy = np.einsum("i,bij,j->b", w, np.stack([A for A, _ in self._blocks]), w)
-                masses = np.stack([b for _, b in self._blocks]) @ w / yy
+                if self._stacked is None:  # once per block: the direction changes every sample, the blocks do not
+                    self._stacked = np.stack([A for A, _ in self._blocks]), np.stack([b for _, b in self._blocks])
+                stacked_A, stacked_b = self._stacked
+                yy = np.einsum("i,bij,j->b", w, stacked_A, w)
+                masses = stacked_b @ w / yy
                 block_forget = self._sums.block_forget
                 weights = yy * block_forget ** np.arange(len(self._blocks) - 1, -1, -1)
                 decay2 = block_forget ** (2 * np.arange(len(self._blocks) - 1, -1, -1))
@@ -331,6 +336,7 @@ class RecursivePayloadLeastSquares:
         self._bw2 = 0.0
         self._bwt = np.zeros(4)
         self._bwtt = np.zeros((4, 4))
+        self._com: tuple[np.ndarray, np.ndarray] | None = None
 
     def _solve(self, A: np.ndarray, b: np.ndarray, samples: float) -> np.ndarray:
         if samples <= 0 or np.trace(A) <= 0:
@@ -352,6 +358,7 @@ class RecursivePayloadLeastSquares:
 
     def update(self, tau_o: np.ndarray, regressor: np.ndarray) -> None:
         """Add one sample, τ_o (n,) N·m against Φ (n, 4)."""
+        self._com = None
         if not self._sums.add(tau_o, regressor):
             return
         block_A, block_b = self._sums.take_block()
@@ -373,7 +380,14 @@ class RecursivePayloadLeastSquares:
         return self._bwtt / self._bw - np.outer(mean, mean)
 
     def com(self) -> tuple[np.ndarray, np.ndarray]:
-        """The CoM c (3,) m in the grasp frame, and its σ (3,) m (inf while unknown)."""
+        """The CoM c (3,) m in the grasp frame, and its σ (3,) m (inf while unknown): new arrays, computed once per
+        sample (the lsq method and the estimator's tick both ask)."""
+        if self._com is None:
+            self._com = self._fit_com()
+        com, std = self._com
+        return com.copy(), std.copy()
+
+    def _fit_com(self) -> tuple[np.ndarray, np.ndarray]:
         theta = self.theta
         com = theta[1:] / theta[0] if theta[0] > 0 else np.full(3, math.nan)
         cov = self._block_covariance()
