@@ -9,9 +9,9 @@ deployment's) and per Zenoh topology (``--zenoh``, default ``client``), alternat
   The router runs in this process, as the supervisor's does.
 * **stack**: the whole stack as ``armscale up`` runs it (``deploy.supervisor.Supervisor``: a Zenoh router in
   this process plus the gateway, estimator, controller and reporter processes), simulated Justina, the
-  default estimator method. Once every service is alive and commands flow, the grasp goal
-  (``[0.4, 0.1, 0.1, 1.0, 0.1, 0.6, -0.3]``, a 2 s move at 0.5 rad/s) is put and the window opens: the arm
-  moves for its first 2 s and stands still after.
+  default estimator method. Once every service is alive and the gateway follows the commands (past its start
+  guard and ramp-in: ``FOLLOWING_SAMPLES``), the grasp goal (``[0.4, 0.1, 0.1, 1.0, 0.1, 0.6, -0.3]``, a 2 s
+  move at 0.5 rad/s) is put and the window opens: the arm moves for its first 2 s and stands still after.
 
 Both on ``tcp/127.0.0.1:<free port>``, with the same QoS on the loop keys (shared/loop_qos.py), and in the same
 topology: ``client``, every process a client of the router (the deployment's default: each message crosses it,
@@ -99,6 +99,11 @@ GOAL = [0.4, 0.1, 0.1, 1.0, 0.1, 0.6, -0.3]
 START_TIMEOUT_S = 120.0
 FLOWING_COMMANDS = 50
 """Commands seen before the window opens: the loop is closed and past its first-sample start-up costs."""
+FOLLOWING_SAMPLES = 25
+"""Consecutive joint_states that must carry the command answering the one before (as applied) before the window
+opens: the stack's gateway applies none for its start guard and blends into them over its ramp-in (0.25 s and
+0.1 s after activation, gateway/safety.py), and a window opened within them counted those samples late (at
+500 Hz, 36 to 123 of a 6 s window's 3000, while the gateway itself counted none late)."""
 GRACE_S = 0.5
 """After the window, how long answers to its last joint_states are still collected."""
 FLOOR = Path(__file__).resolve().with_name("loop_floor.py")
@@ -197,12 +202,23 @@ class _Observer:
                                        lambda s: self.commands.append((clock(), s.payload.to_bytes()))),
         ]
 
-    def wait_flowing(self) -> None:
+    def wait_flowing(self, applied: Callable[[np.ndarray], np.ndarray]) -> None:
+        """Until ``FLOWING_COMMANDS`` commands came and the last ``FOLLOWING_SAMPLES`` joint_states each carry the
+        command answering the one before, as ``applied``: the loop is closed and the gateway follows it."""
         deadline = time.monotonic() + START_TIMEOUT_S
-        while len(self.commands) < FLOWING_COMMANDS:
+        while len(self.commands) < FLOWING_COMMANDS or not self._following(applied):
             if time.monotonic() > deadline:
-                raise RuntimeError(f"no torque commands within {START_TIMEOUT_S:.0f} s")
+                raise RuntimeError(f"no torque commands followed within {START_TIMEOUT_S:.0f} s")
             time.sleep(0.05)
+
+    def _following(self, applied: Callable[[np.ndarray], np.ndarray]) -> bool:
+        tail = 4 * FOLLOWING_SAMPLES
+        states = _first_arrivals(self.states[-tail:], JointState, "seq")
+        answers = _first_arrivals(self.commands[-tail:], TorqueCommand, "answers_seq")
+        checked = sorted(seq for seq in states if seq + 1 in states)[-FOLLOWING_SAMPLES:]
+        return len(checked) == FOLLOWING_SAMPLES and all(
+            seq in answers and np.allclose(states[seq + 1][1], applied(answers[seq][1]), rtol=0.0, atol=1e-9)
+            for seq in checked)
 
     def window(self, kind: str, rate_hz: float, qos: str, pids: dict[str, int], duration_s: float,
                applied: Callable[[np.ndarray], np.ndarray]) -> Capture:
@@ -232,6 +248,10 @@ def _stack_applied(tau: np.ndarray) -> np.ndarray:
     return ACTUATOR.apply(tau)[0]
 
 
+def _floor_applied(tau: np.ndarray) -> np.ndarray:
+    return tau  # the floor's gateway applies a command as it is
+
+
 def run_stack(rate_hz: float, qos: str, mode: str, duration_s: float, priority: int | None = None,
               topology: str = "client") -> Capture:
     """Start a stack, close the loop, put the goal, observe ``duration_s`` s, stop the stack. With ``priority``,
@@ -257,7 +277,7 @@ def run_stack(rate_hz: float, qos: str, mode: str, duration_s: float, priority: 
             observer = _Observer(session, Keys(ROBOT))
             client = StackClient(session, ROBOT)
             client.wait_for(SERVICES, timeout_s=START_TIMEOUT_S)
-            observer.wait_flowing()
+            observer.wait_flowing(_stack_applied)
             pids = {name: pid for name, pid in supervisor.pids().items() if pid is not None}
             client.put_goal(GOAL)
             capture = observer.window("stack", rate_hz, _label(qos, topology), pids, duration_s, _stack_applied)
@@ -298,8 +318,8 @@ def run_floor(rate_hz: float, qos: str, duration_s: float, topology: str = "clie
     with open_router([endpoint], None, ROBOT), open_session(ZenohSettings(connect=[endpoint])) as session:
         observer = _Observer(session, Keys(ROBOT))
         with _floor_processes(endpoint, rate_hz, QOS_VARIANTS[qos], topology) as pids:
-            observer.wait_flowing()
-            return observer.window("floor", rate_hz, _label(qos, topology), pids, duration_s, lambda tau: tau)
+            observer.wait_flowing(_floor_applied)
+            return observer.window("floor", rate_hz, _label(qos, topology), pids, duration_s, _floor_applied)
 
 
 def _label(qos: str, topology: str) -> str:
