@@ -104,6 +104,9 @@ FOLLOWING_SAMPLES = 25
 opens: the stack's gateway applies none for its start guard and blends into them over its ramp-in (0.25 s and
 0.1 s after activation, gateway/safety.py), and a window opened within them counted those samples late (at
 500 Hz, 36 to 123 of a 6 s window's 3000, while the gateway itself counted none late)."""
+FOLLOW_WAIT_S = 3.0
+"""How long after ``FLOWING_COMMANDS`` the window waits for them, s, ten times the start guard and ramp-in: a loop
+that cannot keep up (1 kHz on 2 cores) never follows for that long, and is measured as it is."""
 GRACE_S = 0.5
 """After the window, how long answers to its last joint_states are still collected."""
 FLOOR = Path(__file__).resolve().with_name("loop_floor.py")
@@ -203,12 +206,20 @@ class _Observer:
         ]
 
     def wait_flowing(self, applied: Callable[[np.ndarray], np.ndarray]) -> None:
-        """Until ``FLOWING_COMMANDS`` commands came and the last ``FOLLOWING_SAMPLES`` joint_states each carry the
-        command answering the one before, as ``applied``: the loop is closed and the gateway follows it."""
+        """Until ``FLOWING_COMMANDS`` commands came, then until the last ``FOLLOWING_SAMPLES`` joint_states each carry
+        the command answering the one before, as ``applied`` (the gateway follows the loop), for ``FOLLOW_WAIT_S``
+        at most (said on stderr)."""
         deadline = time.monotonic() + START_TIMEOUT_S
-        while len(self.commands) < FLOWING_COMMANDS or not self._following(applied):
+        while len(self.commands) < FLOWING_COMMANDS:
             if time.monotonic() > deadline:
-                raise RuntimeError(f"no torque commands followed within {START_TIMEOUT_S:.0f} s")
+                raise RuntimeError(f"no torque commands within {START_TIMEOUT_S:.0f} s")
+            time.sleep(0.05)
+        deadline = time.monotonic() + FOLLOW_WAIT_S
+        while not self._following(applied):
+            if time.monotonic() > deadline:
+                print(f"note: no {FOLLOWING_SAMPLES} consecutive commands applied in time within {FOLLOW_WAIT_S:g} s "
+                      "of their flowing: the window opens anyway", file=sys.stderr)
+                return
             time.sleep(0.05)
 
     def _following(self, applied: Callable[[np.ndarray], np.ndarray]) -> bool:
