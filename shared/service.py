@@ -106,6 +106,11 @@ class Inbox:
         except queue.Empty:
             return None
 
+    @property
+    def waiting(self) -> int:
+        """Messages in the inbox now (approximately: the Zenoh threads may be adding one)."""
+        return self._queue.qsize()
+
 
 class Service(Protocol):
     """A process body: runs until ``stop`` is set, then undeclares what it declared."""

@@ -153,3 +153,19 @@ def test_yielding_priority_leaves_a_normal_or_lowest_priority_thread_as_it_is():
 
     assert _in_a_thread(at(os.SCHED_OTHER, 0)) == {"active": False, "priority": 0, "policy": os.SCHED_OTHER}
     assert _in_a_thread(at(os.SCHED_FIFO, 1)) == {"active": False, "priority": 1, "policy": os.SCHED_FIFO}
+
+
+def test_the_inbox_says_how_many_messages_wait_and_drops_the_oldest_when_full():
+    """What the estimator reads before stepping its mass work below the loop: a sample waiting keeps it up."""
+    from types import SimpleNamespace
+
+    from armscale.shared.service import Inbox
+
+    inbox = Inbox(maxsize=2)
+    put = inbox.callback("k")
+    assert inbox.waiting == 0
+    for payload in (b"a", b"b", b"c"):
+        put(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda p=payload: p)))
+    assert inbox.waiting == 2 and inbox.overflows == 1
+    assert inbox.get(timeout_s=0.1) == ("k", b"b")
+    assert inbox.waiting == 1

@@ -288,14 +288,15 @@ class EstimatorService:
 
     def _step(self, message: JointState, state_pub: zenoh.Publisher) -> EstimatorTick:
         """Put ``estimate/state`` for ``message`` as soon as the EKF has it, then do the mass work, one real-time
-        priority below the loop's (shared/realtime.py: it yields a core to the router and the controller carrying
-        the state on; the loop restores the priority once the mass is put)."""
+        priority below the loop's unless the next sample is already waiting (shared/realtime.py: it yields a core to
+        the router and the controller carrying the state on; the loop restores the priority once the mass is put)."""
 
         def publish(state: ControlState) -> None:
             state_pub.put(encode(StateEstimate(
                 stamp=message.stamp, seq=message.seq, q=state.q.tolist(), dq=state.v.tolist(),
                 payload_mass_kg=state.payload_kg,
             )))
-            self.mass_priority.lower()
+            if not self.inbox.waiting:  # with a sample waiting, the mass work is on its critical path: not below it
+                self.mass_priority.lower()
 
         return self.stream.step(message, publish)
