@@ -3,7 +3,8 @@
 What it measures: one ``deploy.simulate.run`` (``--duration`` s, default 20) per case x method x
 seed (methods ``lsq``, ``smo``, ``paper`` and ``momentum``; ``--seeds``, default 3), with
 ``SimulationConfig(robot, mass_kg, com_offset, param_error, estimator={"method": m}, seed=s)``, on
-the defaults otherwise (so ``lsq`` fits the CoM with the mass). The cases:
+the defaults otherwise (so ``lsq`` fits the CoM with the mass, and the controller is the tracking one but for
+the paper's method, which runs the paper's PD + gravity; ``--controller`` names one for every run). The cases:
 
 * ``justina m=...``: Justina with 0.1, 0.25 and 0.5 kg at the profile's grasp point.
 * ``justina perr=...``: 0.25 kg with the estimator's link masses and inertias off by -20% / +20%;
@@ -120,13 +121,13 @@ def cases() -> list[dict[str, Any]]:
     return out
 
 
-def run_one(job: tuple[dict[str, Any], str, int, float]) -> dict[str, Any]:
-    case, method, seed, duration = job
+def run_one(job: tuple[dict[str, Any], str, int, float, str | None]) -> dict[str, Any]:
+    case, method, seed, duration, controller = job
     arm = {"urdf": case["urdf"], **PANDA_FRAMES} if "urdf" in case else {"robot": case["robot"]}
     config = SimulationConfig(
         **arm, mass_kg=case["mass_kg"], com_offset=case.get("com_offset"),
         param_error=case.get("param_error", 0.0), estimator={"method": method}, duration_s=duration, seed=seed,
-        tare=case.get("tare", False) and method in ("lsq", "momentum"),
+        tare=case.get("tare", False) and method in ("lsq", "momentum"), controller=controller,
     )
     result, warnings = run_quietly(config)
     t, mass = np.asarray(result.trace.t), np.asarray(result.trace.mass)
@@ -218,12 +219,14 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2; 1 = in process)")
     parser.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
     parser.add_argument("--cases", nargs="+", default=None, help="only cases whose name starts with one of these")
+    parser.add_argument("--controller", choices=["tracking", "paper"], default=None,
+                        help="every run's controller (default: simulate's, tracking; paper with the paper method)")
     parser.add_argument("--json", action="store_true", help="print a JSON list of rows instead of a table")
     args = parser.parse_args()
 
     selected = [c for c in cases() if args.cases is None or any(c["case"].startswith(p) for p in args.cases)]
     pairs = [(c, m) for c in selected for m in args.methods if not (c.get("tare") and m in NO_TARE_METHODS)]
-    jobs = [(c, m, s, args.duration) for c, m in pairs for s in range(args.seeds)]
+    jobs = [(c, m, s, args.duration, args.controller) for c, m in pairs for s in range(args.seeds)]
     t0 = time.perf_counter()
     summaries = parallel_map(run_one, jobs, args.jobs)
     wall = time.perf_counter() - t0
@@ -232,7 +235,7 @@ def main() -> None:
         rows.append(aggregate(case, method, summaries[i * args.seeds : (i + 1) * args.seeds]))
     title = (
         f"Mass estimation accuracy, {args.duration:g} s runs, {args.seeds} seed(s) per row "
-        f"({len(jobs)} runs in {wall:.0f} s, {args.jobs} jobs)"
+        f"({len(jobs)} runs in {wall:.0f} s, {args.jobs} jobs), controller: {args.controller or 'the default'}"
     )
     emit(rows, COLUMNS, args.json, title)
     for line in (comparison(rows), coverage(rows)):

@@ -72,7 +72,8 @@ class SimulationConfig(BaseModel):
         default=None, description="Which frame a tip name shared by a link and a joint means; default: the link."
     )
     controller: Literal["tracking", "paper"] | None = Field(
-        default=None, description="Controller; default: paper with the paper method, tracking otherwise."
+        default=None,
+        description="Controller; default: paper with the paper method (the paper's experiment), tracking otherwise.",
     )
     mass_kg: float = Field(default=0.25, ge=0, le=100, description="True object mass, kg.")
     com_offset: tuple[float, float, float] | None = Field(
@@ -364,16 +365,17 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
 
 
 def controller_of(config: SimulationConfig) -> str:
-    """The controller a run uses: the one named; else, on a shipped robot, the paper's PD + gravity with the
-    profile's gains (the paper's experiment and every figure before the tracking controller, digit for digit,
-    and what the stack runs by default); on an arm with an automatic profile (``urdf``), which has no hand-set
-    gains, the tracking controller. With a tare of a −20% model on Justina the tracking controller read +2.9% at
-    12 s (PD + gravity +0.16%) while its PD rested where its error balanced the torque the model misses, 4.7 mrad
-    apart in the empty tare pass and the loaded one (the tare is pose-bound); its integral now rests both at the
-    goal (0.03 mrad apart) and it reads +0.46% at 12 s, +0.20% at 20 s (+0.19%). It settles 1.8 s after its
-    stop against 0.75 s, which is not explained yet: until it is, it is not the default here."""
+    """The controller a run uses: the one named; else, with the paper's method, the paper's PD + gravity with the
+    profile's gains (the paper's experiment digit for digit: its method and its controller); else the tracking
+    controller, on a shipped robot as on an arm with an automatic profile (``urdf``). ``controller="paper"`` gives
+    every lsq figure from before the tracking controller, digit for digit.
+
+    Tracking settles later after its stop than PD + gravity in one case only, a tared −20% model (12 s: 1.78 s
+    against 0.75 s), and it settles earlier in the run all the same (6.2 s against 7.3 s from t = 0): its arm
+    stops 2.1 s sooner (4.4 s against 6.5 s), and the tare, which holds at the rest poses alone, restarts the fit
+    where the arm enters its reach, which under tracking is 0.26 s before the move ends: the blocks of the move's
+    end (0.15 kg of 0.25, the model's −20% inertias uncorrected) hold σ above publishable until the fit's
+    2 s memory has forgotten them (README "armscale simulate")."""
     if config.controller is not None:
         return config.controller
-    return "tracking" if config.urdf is not None else "paper"
-
-
+    return "paper" if config.estimator.method == "paper" else "tracking"

@@ -23,7 +23,7 @@ CASES = {
     "katana_0.1": {"robot": "katana", "mass_kg": 0.1},
     "katana_0.2": {"robot": "katana", "mass_kg": 0.2},
     "justina_paper": {"estimator": {"method": "paper"}},
-    "justina_tracking": {"controller": "tracking"},
+    "justina_paper_controller": {"controller": "paper"},
     "justina_under": {"param_error": -0.2},
     "justina_over": {"param_error": 0.2},
     # 3 cm off the grip centre, along the grasp frame's x (the fingers) and z.
@@ -57,8 +57,9 @@ def test_an_object_off_centre_is_weighed_and_located(summaries, case):
 
 
 def test_the_tracking_controller_keeps_justina_on_its_path(summaries):
-    tracking, paper = summaries["justina_tracking"], summaries["justina_default"]
+    tracking, paper = summaries["justina_default"], summaries["justina_paper_controller"]
     assert tracking["controller"] == "tracking" and paper["controller"] == "paper"
+    assert summaries["justina_paper"]["controller"] == "paper"  # the paper's method: the paper's experiment
     assert tracking["max_tracking_error_rad"] <= 0.05
     assert paper["max_tracking_error_rad"] > 0.1  # the paper's soft PD + gravity: 0.19 rad at joint 6
     assert tracking["stop_time_s"] < paper["stop_time_s"]

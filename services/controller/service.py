@@ -67,8 +67,8 @@ class ControllerServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     mean_speed: float = Field(default=0.5, gt=0, le=10, description="Quintic mean speed of the largest move, rad/s.")
     controller: Literal["tracking", "paper"] = Field(
-        default="paper", description="paper: PD + gravity with the profile's gains; tracking: the reference's "
-        "dynamics fed forward, gains from the model, moves stretched to the joints' limits.")
+        default="tracking", description="tracking: the reference's dynamics fed forward, gains from the model, "
+        "moves stretched to the joints' limits; paper: PD + gravity with the profile's gains (the paper's experiment).")
     goal_dir: Path = Field(default_factory=_default_goal_dir,
                            description="Folder of the last accepted goal, one file per robot and router.")
 
