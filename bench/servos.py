@@ -63,25 +63,27 @@ COLUMNS = [
 
 
 def _config(servos: str, bounds: str, weighing: str, method: str, mass: float, seed: int, duration: float,
-            calibration: Path | None) -> SimulationConfig:
+            calibration: Path | None, controller: str | None) -> SimulationConfig:
     gesture = weighing != "rest"
     return SimulationConfig(
         mass_kg=mass, seed=seed, duration_s=max(duration, GESTURE_DURATION_S) if gesture else duration,
         plant={"actuators": {"set": servos}}, estimator={"method": method, "friction": {"model": bounds}},
         gesture={"enabled": gesture}, calibration_file=calibration if weighing == "calibrated" else None,
+        controller=controller,
     )
 
 
-def calibrate_one(job: tuple[str, int, Path]) -> None:
+def calibrate_one(job: tuple[str, int, Path, str | None]) -> None:
     """Take seed's calibration of ``servos`` into ``path`` (the two passes of ``simulate --calibrate``)."""
-    servos, seed, path = job
-    config = _config(servos, servos, "calibrated", "lsq", REFERENCE_KG, seed, GESTURE_DURATION_S, path)
+    servos, seed, path, controller = job
+    config = _config(servos, servos, "calibrated", "lsq", REFERENCE_KG, seed, GESTURE_DURATION_S, path, controller)
     run_quietly(config.model_copy(update={"calibrate": True, "duration_s": GESTURE_DURATION_S - 2}))
 
 
-def run_one(job: tuple[str, str, str, str, float, int, float, Path | None]) -> dict[str, Any]:
-    servos, bounds, weighing, method, mass, seed, duration, calibration = job
-    summary = run_quietly(_config(servos, bounds, weighing, method, mass, seed, duration, calibration))[0].summary
+def run_one(job: tuple[str, str, str, str, float, int, float, Path | None, str | None]) -> dict[str, Any]:
+    servos, bounds, weighing, method, mass, seed, duration, calibration, controller = job
+    config = _config(servos, bounds, weighing, method, mass, seed, duration, calibration, controller)
+    summary = run_quietly(config)[0].summary
     report = summary["report_state"]
     error = summary["error_pct"] if report == "settled" else None
     std = summary["std_kg"]
@@ -122,6 +124,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5, help="seeds 0..N-1 per mass (default 5)")
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
     parser.add_argument("--duration", type=float, default=12.0, help="simulated seconds per run (default 12)")
+    parser.add_argument("--controller", choices=["tracking", "paper"], default=None,
+                        help="every run's controller (default: simulate's, tracking; paper with the paper method)")
     parser.add_argument("--json", action="store_true", help="print a JSON list of rows instead of a table")
     args = parser.parse_args()
 
@@ -137,18 +141,20 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="armscale-servos-") as folder:
         calibration = {(s, seed): Path(folder) / f"{s}-{seed}.json" for s, _, w, _ in rows_spec if w == "calibrated"
                        for seed in range(args.seeds)}
-        jobs = [(s, b, w, m, mass, seed, args.duration, calibration.get((s, seed)))
+        jobs = [(s, b, w, m, mass, seed, args.duration, calibration.get((s, seed)), args.controller)
                 for s, b, w, m in rows_spec for mass, seed in per_row]
         print(f"{len(calibration)} calibrations, then {len(jobs)} runs of {args.duration:g} s "
               f"({GESTURE_DURATION_S:g} s with the gesture) on {args.jobs} processes...", file=sys.stderr)
         t0 = time.perf_counter()
-        parallel_map(calibrate_one, [(s, seed, path) for (s, seed), path in calibration.items()], args.jobs)
+        parallel_map(calibrate_one, [(s, seed, path, args.controller) for (s, seed), path in calibration.items()],
+                     args.jobs)
         results = parallel_map(run_one, jobs, args.jobs)
         wall = time.perf_counter() - t0
     k = len(per_row)
     rows = [aggregate(*spec, results[i * k : (i + 1) * k]) for i, spec in enumerate(rows_spec)]
     title = (f"Justina on servos, {', '.join(map(str, MASSES))} kg x seeds 0-{args.seeds - 1}, {args.duration:g} s "
-             f"runs, calibrations with {REFERENCE_KG:g} kg ({len(jobs)} runs in {wall:.0f} s)")
+             f"runs, calibrations with {REFERENCE_KG:g} kg ({len(jobs)} runs in {wall:.0f} s), controller: "
+             f"{args.controller or 'the default'}")
     emit(rows, COLUMNS, args.json, title)
 
 
