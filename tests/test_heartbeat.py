@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
+from armscale.services.controller.pd_gravity import PDGravityController
 from armscale.services.controller.service import PAYLOAD_HOLD_S, ControllerService, ControllerServiceConfig
 from armscale.services.reporter.reporter import Reporter, ReporterConfig
 from armscale.shared.heartbeat import (
@@ -22,7 +23,7 @@ from armscale.shared.heartbeat import (
     read_local_beats,
 )
 from armscale.shared.keys import Keys
-from armscale.shared.profiles import load_profile, load_robot
+from armscale.shared.profiles import TRACKING_GAINS, load_profile, load_robot
 from armscale.shared.schemas.codec import decode, encode
 from armscale.shared.schemas.estimate import MassEstimate, StateEstimate
 from armscale.shared.schemas.heartbeat import Heartbeat
@@ -239,19 +240,25 @@ def test_reporter_takes_a_stopping_estimator_as_an_outage_at_once() -> None:
     assert report.state == "invalid" and report.stale and report.mass_kg == 0.25
 
 
-@pytest.fixture(scope="module")
-def controller() -> ControllerService:
+def _controller_service(**config: str) -> ControllerService:
     profile = load_profile("justina")
     context = ServiceContext(None, Keys("justina"), profile, load_robot(profile),  # type: ignore[arg-type]
                              HeartbeatConfig(), 250.0, logging.getLogger("test"))
-    return ControllerService(context, ControllerServiceConfig())
+    return ControllerService(context, ControllerServiceConfig(**config))
+
+
+@pytest.fixture(scope="module")
+def controller() -> ControllerService:
+    return _controller_service()
 
 
 def _state(seq: int, q: np.ndarray, payload: float = 0.0) -> StateEstimate:
     return StateEstimate(stamp=seq * H, seq=seq, q=q.tolist(), dq=[0.0] * len(q), payload_mass_kg=payload)
 
 
-def test_controller_replans_from_the_estimated_pose_after_a_gap(controller: ControllerService) -> None:
+@pytest.mark.parametrize("kind", ["tracking", "paper"])
+def test_controller_replans_from_the_estimated_pose_after_a_gap(kind: str) -> None:
+    controller = _controller_service(controller=kind)
     robot = controller.robot
     goal = np.array(load_profile("justina").grasp_pose)
     q = goal.copy()
@@ -263,11 +270,16 @@ def test_controller_replans_from_the_estimated_pose_after_a_gap(controller: Cont
     sagged = goal + 0.2
     first = controller._command(_state(500, sagged), now=2.0)
     assert controller.resumes == 1
-    # No step: the new trajectory starts where the arm is, so PD adds nothing, and the payload is still held.
+    # No step: the new trajectory starts where the arm is, so the feedback adds nothing (the tracking controller's
+    # integral took nothing up at the goal), and the payload is still held.
     pd_free = robot.gravity_torque(sagged) - 0.25 * robot.payload_gravity_regressor(
         sagged, controller.controller.grasp.frame, controller.controller.grasp.offset)
     np.testing.assert_allclose(first.tau, np.clip(pd_free, -robot.effort_limit, robot.effort_limit), atol=1e-9)
-    assert np.max(np.abs(np.array(first.tau) - np.array(held.tau))) < np.max(np.abs(controller.controller.kp * 0.2))
+    feedback = controller.controller
+    # What the feedback would have added for the 0.2 rad had the trajectory started at the old goal.
+    stiff = feedback.kp * 0.2 if isinstance(feedback, PDGravityController) else feedback.inertia(sagged, 0.25) @ (
+        TRACKING_GAINS[0] * feedback.omega**2 * 0.2)
+    assert np.max(np.abs(np.array(first.tau) - np.array(held.tau))) < np.max(np.abs(stiff))
     np.testing.assert_allclose(controller.trajectory.q1, goal)
     # Without a confident payload for PAYLOAD_HOLD_S, the estimator's zero is believed.
     steps = round(PAYLOAD_HOLD_S / 0.05) + 2
@@ -278,8 +290,9 @@ def test_controller_replans_from_the_estimated_pose_after_a_gap(controller: Cont
 
 
 def test_controller_sees_a_jump_as_a_resume(controller: ControllerService) -> None:
-    before = controller.resumes
     q = np.array(load_profile("justina").grasp_pose)
+    controller._command(_state(900, q), now=29.6)  # holding the pose it was given
+    before = controller.resumes
     controller._command(_state(1000, q), now=30.0)
     assert controller.resumes == before + 1  # a gap in samples and in wall time
     controller._command(_state(1001, q), now=30.004)
