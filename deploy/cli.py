@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--controller", choices=["tracking", "paper"],
                      help="tracking: the reference's dynamics fed forward, gains from the model; paper: PD + gravity "
                           "with the profile's gains, the paper's experiment (default: tracking; paper with "
-                          "--method paper)")
+                          "--method paper or geared servos)")
     run.add_argument("--grasp-at", type=float, metavar="S", help="start empty; the object appears at S seconds")
     run.add_argument("--release-at", type=float, metavar="S", help="the object vanishes at S seconds")
     run.add_argument("--tare", action="store_true",

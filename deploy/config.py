@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from armscale.gateway.config import GatewayConfig
 from armscale.services.controller.service import ControllerServiceConfig
+from armscale.services.controller.tracking import default_controller
 from armscale.services.estimator.core import EstimatorConfig
 from armscale.services.estimator.service import EstimatorServiceConfig
 from armscale.services.reporter.reporter import ReporterConfig
@@ -97,6 +98,17 @@ class DeploymentConfig(BaseModel):
     ros2: Ros2BridgeConfig = Field(
         default_factory=Ros2BridgeConfig, description="The ROS 2 bridge; the supervisor runs it when enabled."
     )
+
+    @model_validator(mode="after")
+    def _default_controller(self) -> DeploymentConfig:
+        """A deployment that names no controller takes simulate's rule (``tracking.default_controller``): the paper's
+        PD + gravity with the paper's method or on geared servos (a Dynamixel bus, servo actuators in the sim
+        gateway's plant, or a friction model named), else the tracking controller."""
+        if "controller" not in self.controller.model_fields_set:
+            friction = (self.gateway.kind == "dynamixel" or self.gateway.plant.actuators.set != "ideal"
+                        or self.estimator.friction.model != "none")
+            self.controller.controller = default_controller(self.estimator.method, friction)  # type: ignore[assignment]
+        return self
 
     @model_validator(mode="after")
     def _weighing_needs_friction(self) -> DeploymentConfig:

@@ -29,7 +29,7 @@ from armscale.gateway.safety import JointLimits, SafetyConfig, TorqueLimiter
 from armscale.gateway.sim.actuators import JointActuators
 from armscale.gateway.sim.plant import PlantConfig, SimulatedArm, profile_plant_config
 from armscale.services.controller.pd_gravity import PDGravityController
-from armscale.services.controller.tracking import TrackingController
+from armscale.services.controller.tracking import TrackingController, default_controller
 from armscale.services.controller.trajectory import QuinticTrajectory, limited_duration
 from armscale.services.estimator.calibration import CalibrationData
 from armscale.services.estimator.core import EstimatorConfig, MassEstimator
@@ -73,7 +73,8 @@ class SimulationConfig(BaseModel):
     )
     controller: Literal["tracking", "paper"] | None = Field(
         default=None,
-        description="Controller; default: paper with the paper method (the paper's experiment), tracking otherwise.",
+        description="Controller; default: tracking on torque sources, paper with the paper method (the paper's "
+        "experiment) or on geared servos (actuators other than ideal, or a friction model).",
     )
     mass_kg: float = Field(default=0.25, ge=0, le=100, description="True object mass, kg.")
     com_offset: tuple[float, float, float] | None = Field(
@@ -365,17 +366,17 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
 
 
 def controller_of(config: SimulationConfig) -> str:
-    """The controller a run uses: the one named; else, with the paper's method, the paper's PD + gravity with the
-    profile's gains (the paper's experiment digit for digit: its method and its controller); else the tracking
-    controller, on a shipped robot as on an arm with an automatic profile (``urdf``). ``controller="paper"`` gives
-    every lsq figure from before the tracking controller, digit for digit.
+    """The controller a run uses: the one named; else the tracking controller on torque sources and the paper's
+    PD + gravity with the paper's method or on geared servos (``tracking.default_controller`` says why).
+    ``controller="paper"`` gives every figure from before the tracking controller, digit for digit.
 
-    Tracking settles later after its stop than PD + gravity in one case only, a tared −20% model (12 s: 1.78 s
-    against 0.75 s), and it settles earlier in the run all the same (6.2 s against 7.3 s from t = 0): its arm
-    stops 2.1 s sooner (4.4 s against 6.5 s), and the tare, which holds at the rest poses alone, restarts the fit
-    where the arm enters its reach, which under tracking is 0.26 s before the move ends: the blocks of the move's
-    end (0.15 kg of 0.25, the model's −20% inertias uncorrected) hold σ above publishable until the fit's
-    2 s memory has forgotten them (README "armscale simulate")."""
+    Tracking settles later after its stop than PD + gravity with a tared −20% model (12 s: 1.78 s against
+    0.75 s), and it settles earlier in the run all the same (6.2 s against 7.3 s from t = 0): its arm stops
+    2.1 s sooner (4.4 s against 6.5 s), and the tare, which holds at the rest poses alone, restarts the fit
+    where the arm enters its reach, which under tracking is 0.26 s before the move ends: the blocks of the
+    move's end (0.15 kg of 0.25, the model's −20% inertias uncorrected) hold σ above publishable until the
+    fit's 2 s memory has forgotten them (README "Results")."""
     if config.controller is not None:
         return config.controller
-    return "paper" if config.estimator.method == "paper" else "tracking"
+    friction = config.plant.actuators.set != "ideal" or config.estimator.friction.model != "none"
+    return default_controller(config.estimator.method, friction)

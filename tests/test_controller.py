@@ -178,3 +178,31 @@ def test_payload_compensation_equals_loaded_arm_gravity(justina, mass):
     loaded = robot.with_payload(profile.payload(mass))
     np.testing.assert_allclose(command.tau, loaded.gravity_torque(q), atol=1e-12)
     assert np.max(np.abs(command.tau - robot.gravity_torque(q))) > 0.05 * mass
+
+
+@pytest.mark.parametrize(
+    ("deployment", "expected"),
+    [
+        ({}, "tracking"),  # the sim gateway's torque sources
+        ({"gateway": {"kind": "dynamixel"}}, "paper"),  # geared servos: the tracking PID hunts in their stiction
+        ({"gateway": {"plant": {"actuators": {"set": "m6"}}}}, "paper"),
+        ({"estimator": {"friction": {"model": "m6"}}}, "paper"),
+        ({"estimator": {"method": "paper"}}, "paper"),  # the paper's experiment
+        ({"gateway": {"kind": "dynamixel"}, "controller": {"controller": "tracking"}}, "tracking"),  # named: kept
+        ({"controller": {"controller": "paper"}}, "paper"),
+    ],
+)
+def test_a_deployment_and_a_run_that_name_no_controller_take_the_same_rule(deployment, expected) -> None:
+    from armscale.deploy.config import DeploymentConfig
+    from armscale.deploy.simulate import SimulationConfig, controller_of
+
+    assert DeploymentConfig.model_validate(deployment).controller.controller == expected
+    gateway = deployment.get("gateway", {})
+    if gateway.get("kind") == "dynamixel":
+        return  # simulate has no bus
+    run = {"plant": gateway["plant"]} if "plant" in gateway else {}
+    if "estimator" in deployment:
+        run["estimator"] = deployment["estimator"]
+    if "controller" in deployment:
+        run["controller"] = deployment["controller"]["controller"]
+    assert controller_of(SimulationConfig.model_validate(run)) == expected
