@@ -100,17 +100,6 @@ class DeploymentConfig(BaseModel):
     )
 
     @model_validator(mode="after")
-    def _default_controller(self) -> DeploymentConfig:
-        """A deployment that names no controller takes simulate's rule (``tracking.default_controller``): the paper's
-        PD + gravity with the paper's method or on geared servos (a Dynamixel bus, servo actuators in the sim
-        gateway's plant, or a friction model named), else the tracking controller."""
-        if "controller" not in self.controller.model_fields_set:
-            friction = (self.gateway.kind == "dynamixel" or self.gateway.plant.actuators.set != "ideal"
-                        or self.estimator.friction.model != "none")
-            self.controller.controller = default_controller(self.estimator.method, friction)  # type: ignore[assignment]
-        return self
-
-    @model_validator(mode="after")
     def _weighing_needs_friction(self) -> DeploymentConfig:
         if self.gesture.enabled and self.estimator.friction.model == "none":
             raise ValueError("gesture.enabled: the weighing gesture needs [estimator.friction] model, the servos' "
@@ -134,6 +123,18 @@ class DeploymentConfig(BaseModel):
                 where = ".".join(str(p) for p in first["loc"])
                 raise ValueError(f"zenoh.{where} for {service}: {first['msg']}") from e
         return self
+
+    def controller_kind(self) -> str:
+        """The controller this deployment runs: the one ``[controller]`` names, else simulate's rule
+        (``tracking.default_controller``): the paper's PD + gravity with the paper's method or on geared servos
+        (a Dynamixel bus, servo actuators in the sim gateway's plant, a friction model), else the tracking one.
+        Read when the controller starts, so that it sees the gateway a caller set after validation (the demo's
+        ``--gateway``, ``--actuators``)."""
+        if self.controller.controller is not None:
+            return self.controller.controller
+        friction = (self.gateway.kind == "dynamixel" or self.gateway.plant.actuators.set != "ideal"
+                    or self.estimator.friction.model != "none")
+        return default_controller(self.estimator.method, friction)
 
 
 class ConfigError(ValueError):

@@ -196,7 +196,7 @@ def test_a_deployment_and_a_run_that_name_no_controller_take_the_same_rule(deplo
     from armscale.deploy.config import DeploymentConfig
     from armscale.deploy.simulate import SimulationConfig, controller_of
 
-    assert DeploymentConfig.model_validate(deployment).controller.controller == expected
+    assert DeploymentConfig.model_validate(deployment).controller_kind() == expected
     gateway = deployment.get("gateway", {})
     if gateway.get("kind") == "dynamixel":
         return  # simulate has no bus

@@ -66,9 +66,10 @@ def _default_goal_dir() -> Path:
 class ControllerServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     mean_speed: float = Field(default=0.5, gt=0, le=10, description="Quintic mean speed of the largest move, rad/s.")
-    controller: Literal["tracking", "paper"] = Field(
-        default="tracking", description="tracking: the reference's dynamics fed forward, gains from the model, "
-        "moves stretched to the joints' limits; paper: PD + gravity with the profile's gains (the paper's experiment).")
+    controller: Literal["tracking", "paper"] | None = Field(
+        default=None, description="tracking: the reference's dynamics fed forward, gains from the model, moves "
+        "stretched to the joints' limits; paper: PD + gravity with the profile's gains (the paper's experiment). "
+        "Unnamed: the deployment's rule (DeploymentConfig.controller_kind), tracking where nothing says otherwise.")
     goal_dir: Path = Field(default_factory=_default_goal_dir,
                            description="Folder of the last accepted goal, one file per robot and router.")
 
@@ -85,7 +86,9 @@ class ControllerService:
         self.keys = context.keys
         profile = context.profile
         self.controller: PDGravityController | TrackingController
-        if config.controller == "paper":
+        self.kind = config.controller or "tracking"
+        """The controller this service runs, ``tracking`` or ``paper``."""
+        if self.kind == "paper":
             self.controller = PDGravityController(
                 self.robot, np.array(profile.kp), np.array(profile.kd), profile.grasp_point()
             )
@@ -272,7 +275,7 @@ class ControllerService:
     def _trajectory(self, start: np.ndarray, goal: np.ndarray, t0: float) -> QuinticTrajectory:
         """The quintic from ``start`` to ``goal``; for the tracking controller, stretched to the joints' limits."""
         speed = self.config.mean_speed
-        shortest = 0.0 if self.config.controller == "paper" else limited_duration(self.robot, start, goal, speed)
+        shortest = 0.0 if self.kind == "paper" else limited_duration(self.robot, start, goal, speed)
         return QuinticTrajectory(start, goal, speed, t0=t0, robot=self.robot, min_duration=shortest)
 
     def _resumed(self, state: StateEstimate, now: float) -> str | None:
