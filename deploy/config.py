@@ -17,7 +17,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from armscale.gateway.config import GatewayConfig
 from armscale.services.controller.service import ControllerServiceConfig
-from armscale.services.controller.tracking import default_controller
 from armscale.services.estimator.core import EstimatorConfig
 from armscale.services.estimator.service import EstimatorServiceConfig
 from armscale.services.reporter.reporter import ReporterConfig
@@ -125,16 +124,14 @@ class DeploymentConfig(BaseModel):
         return self
 
     def controller_kind(self) -> str:
-        """The controller this deployment runs: the one ``[controller]`` names, else simulate's rule
-        (``tracking.default_controller``): the paper's PD + gravity with the paper's method or on geared servos
-        (a Dynamixel bus, servo actuators in the sim gateway's plant, a friction model), else the tracking one.
-        Read when the controller starts, so that it sees the gateway a caller set after validation (the demo's
-        ``--gateway``, ``--actuators``)."""
-        if self.controller.controller is not None:
-            return self.controller.controller
-        friction = (self.gateway.kind == "dynamixel" or self.gateway.plant.actuators.set != "ideal"
-                    or self.estimator.friction.model != "none")
-        return default_controller(self.estimator.method, friction)
+        """The controller this deployment runs: the one ``[controller]`` names, else the paper's PD + gravity, not yet
+        simulate's rule (``tracking.default_controller``: tracking on torque sources). The gateway's hold keeps
+        gravity, the commanded payload's weight and a PD with the profile's soft gains: it holds an arm that PD +
+        gravity held, not the share of the load that the tracking controller's integral held (what the estimate
+        missed of the object, what the model misses), and under tracking the held arm moved 0.0103-0.0118 rad
+        where a hold must keep within 0.01 rad (tests/test_two_hosts.py's main computer restart, 2 of 3 runs;
+        tests/test_hold_and_resume.py on the emulated bus, 1 of 4), against 0 of 2 and 0 of 1 under PD + gravity."""
+        return self.controller.controller or "paper"
 
 
 class ConfigError(ValueError):

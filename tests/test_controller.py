@@ -181,28 +181,24 @@ def test_payload_compensation_equals_loaded_arm_gravity(justina, mass):
 
 
 @pytest.mark.parametrize(
-    ("deployment", "expected"),
+    ("run", "expected"),
     [
-        ({}, "tracking"),  # the sim gateway's torque sources
-        ({"gateway": {"kind": "dynamixel"}}, "paper"),  # geared servos: the tracking PID hunts in their stiction
-        ({"gateway": {"plant": {"actuators": {"set": "m6"}}}}, "paper"),
+        ({}, "tracking"),  # torque sources
+        ({"plant": {"actuators": {"set": "m6"}}}, "paper"),  # geared servos: the tracking PID hunts in the stiction
         ({"estimator": {"friction": {"model": "m6"}}}, "paper"),
         ({"estimator": {"method": "paper"}}, "paper"),  # the paper's experiment
-        ({"gateway": {"kind": "dynamixel"}, "controller": {"controller": "tracking"}}, "tracking"),  # named: kept
-        ({"controller": {"controller": "paper"}}, "paper"),
+        ({"plant": {"actuators": {"set": "m6"}}, "controller": "tracking"}, "tracking"),  # named: kept
     ],
 )
-def test_a_deployment_and_a_run_that_name_no_controller_take_the_same_rule(deployment, expected) -> None:
-    from armscale.deploy.config import DeploymentConfig
+def test_a_run_that_names_no_controller_tracks_on_torque_sources(run, expected) -> None:
     from armscale.deploy.simulate import SimulationConfig, controller_of
 
-    assert DeploymentConfig.model_validate(deployment).controller_kind() == expected
-    gateway = deployment.get("gateway", {})
-    if gateway.get("kind") == "dynamixel":
-        return  # simulate has no bus
-    run = {"plant": gateway["plant"]} if "plant" in gateway else {}
-    if "estimator" in deployment:
-        run["estimator"] = deployment["estimator"]
-    if "controller" in deployment:
-        run["controller"] = deployment["controller"]["controller"]
     assert controller_of(SimulationConfig.model_validate(run)) == expected
+
+
+def test_a_deployment_that_names_no_controller_runs_the_papers() -> None:
+    from armscale.deploy.config import DeploymentConfig
+
+    assert DeploymentConfig().controller_kind() == "paper"  # until the gateway's hold keeps the integral's share
+    named = DeploymentConfig.model_validate({"controller": {"controller": "tracking"}})
+    assert named.controller_kind() == "tracking"

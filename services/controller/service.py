@@ -69,7 +69,7 @@ class ControllerServiceConfig(BaseModel):
     controller: Literal["tracking", "paper"] | None = Field(
         default=None, description="tracking: the reference's dynamics fed forward, gains from the model, moves "
         "stretched to the joints' limits; paper: PD + gravity with the profile's gains (the paper's experiment). "
-        "Unnamed: the deployment's rule (DeploymentConfig.controller_kind), tracking where nothing says otherwise.")
+        "Unnamed: paper, not yet tracking (DeploymentConfig.controller_kind says why).")
     goal_dir: Path = Field(default_factory=_default_goal_dir,
                            description="Folder of the last accepted goal, one file per robot and router.")
 
@@ -86,7 +86,7 @@ class ControllerService:
         self.keys = context.keys
         profile = context.profile
         self.controller: PDGravityController | TrackingController
-        self.kind = config.controller or "tracking"
+        self.kind = config.controller or "paper"
         """The controller this service runs, ``tracking`` or ``paper``."""
         if self.kind == "paper":
             self.controller = PDGravityController(
