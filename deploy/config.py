@@ -123,16 +123,6 @@ class DeploymentConfig(BaseModel):
                 raise ValueError(f"zenoh.{where} for {service}: {first['msg']}") from e
         return self
 
-    def controller_kind(self) -> str:
-        """The controller this deployment runs: the one ``[controller]`` names, else the paper's PD + gravity, not yet
-        simulate's rule (``tracking.default_controller``: tracking on torque sources). The gateway's hold keeps
-        gravity, the commanded payload's weight and a PD with the profile's soft gains: it holds an arm that PD +
-        gravity held, not the share of the load that the tracking controller's integral held (what the estimate
-        missed of the object, what the model misses), and under tracking the held arm moved 0.0103-0.0118 rad
-        where a hold must keep within 0.01 rad (tests/test_two_hosts.py's main computer restart, 2 of 3 runs;
-        tests/test_hold_and_resume.py on the emulated bus, 1 of 4), against 0 of 2 and 0 of 1 under PD + gravity."""
-        return self.controller.controller or "paper"
-
 
 class ConfigError(ValueError):
     """A deployment file that cannot be used; the message names the field."""

@@ -54,9 +54,8 @@ def _ros2_bridge(context: ServiceContext, config: DeploymentConfig) -> Service:
 BUILDERS: dict[str, Callable[[ServiceContext, DeploymentConfig], Service]] = {
     "gateway": _gateway,
     "estimator": lambda context, config: EstimatorService(context, config.estimator, config.estimator_service),
-    "controller": lambda context, config: ControllerService(
-        context, config.controller.model_copy(update={"controller": config.controller_kind()}), config.gesture,
-        config.estimator.friction.model),
+    "controller": lambda context, config: ControllerService(context, config.controller, config.gesture,
+                                                            config.estimator.friction.model),
     "reporter": lambda context, config: ReporterService(context, config.reporter),
     "ros2_bridge": _ros2_bridge,
 }

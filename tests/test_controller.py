@@ -199,6 +199,7 @@ def test_a_run_that_names_no_controller_tracks_on_torque_sources(run, expected) 
 def test_a_deployment_that_names_no_controller_runs_the_papers() -> None:
     from armscale.deploy.config import DeploymentConfig
 
-    assert DeploymentConfig().controller_kind() == "paper"  # until the gateway's hold keeps the integral's share
+    # Not yet tracking: the gateway's hold keeps PD + gravity's load, not the tracking integral's share of it.
+    assert DeploymentConfig().controller.controller == "paper"
     named = DeploymentConfig.model_validate({"controller": {"controller": "tracking"}})
-    assert named.controller_kind() == "tracking"
+    assert named.controller.controller == "tracking"

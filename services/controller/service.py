@@ -66,10 +66,10 @@ def _default_goal_dir() -> Path:
 class ControllerServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     mean_speed: float = Field(default=0.5, gt=0, le=10, description="Quintic mean speed of the largest move, rad/s.")
-    controller: Literal["tracking", "paper"] | None = Field(
-        default=None, description="tracking: the reference's dynamics fed forward, gains from the model, moves "
-        "stretched to the joints' limits; paper: PD + gravity with the profile's gains (the paper's experiment). "
-        "Unnamed: paper, not yet tracking (DeploymentConfig.controller_kind says why).")
+    controller: Literal["tracking", "paper"] = Field(
+        default="paper", description="paper: PD + gravity with the profile's gains; tracking: the reference's "
+        "dynamics fed forward, gains from the model, moves stretched to the joints' limits (simulate's default on "
+        "torque sources, not yet the stack's: the gateway's hold does not keep its integral's share of the load).")
     goal_dir: Path = Field(default_factory=_default_goal_dir,
                            description="Folder of the last accepted goal, one file per robot and router.")
 
@@ -86,9 +86,7 @@ class ControllerService:
         self.keys = context.keys
         profile = context.profile
         self.controller: PDGravityController | TrackingController
-        self.kind = config.controller or "paper"
-        """The controller this service runs, ``tracking`` or ``paper``."""
-        if self.kind == "paper":
+        if config.controller == "paper":
             self.controller = PDGravityController(
                 self.robot, np.array(profile.kp), np.array(profile.kd), profile.grasp_point()
             )
@@ -275,7 +273,7 @@ class ControllerService:
     def _trajectory(self, start: np.ndarray, goal: np.ndarray, t0: float) -> QuinticTrajectory:
         """The quintic from ``start`` to ``goal``; for the tracking controller, stretched to the joints' limits."""
         speed = self.config.mean_speed
-        shortest = 0.0 if self.kind == "paper" else limited_duration(self.robot, start, goal, speed)
+        shortest = 0.0 if self.config.controller == "paper" else limited_duration(self.robot, start, goal, speed)
         return QuinticTrajectory(start, goal, speed, t0=t0, robot=self.robot, min_duration=shortest)
 
     def _resumed(self, state: StateEstimate, now: float) -> str | None:
