@@ -368,7 +368,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
 def controller_of(config: SimulationConfig) -> str:
     """The controller a run uses: the one named; else the tracking controller on torque sources and the paper's
     PD + gravity with the paper's method or on geared servos (``tracking.default_controller`` says why).
-    ``controller="paper"`` gives every figure from before the tracking controller, digit for digit.
+    ``controller="paper"`` gives every shipped robot's figure from before the tracking controller, digit for digit.
 
     Tracking settles later after its stop than PD + gravity with a tared −20% model (12 s: 1.78 s against
     0.75 s), and it settles earlier in the run all the same (6.2 s against 7.3 s from t = 0): its arm stops

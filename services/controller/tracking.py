@@ -36,8 +36,9 @@ from armscale.shared.robot_model import RobotModel
 
 
 def default_controller(method: str, friction: bool) -> str:
-    """The controller of a run or a deployment that names none: the paper's PD + gravity with the paper's method
-    (``method``, the paper's experiment) or on servos with gearbox friction (``friction``); else tracking.
+    """The controller of a simulate run that names none: the paper's PD + gravity with the paper's method
+    (``method``, the paper's experiment) or on servos with gearbox friction (``friction``); else tracking. (A
+    deployment's stays the paper's: ControllerServiceConfig says why.)
 
     On geared servos this controller's stiff PID hunts in the stiction. Justina on m6 servos (simulate --actuators
     m6) holding 0.1 and 0.25 kg came to rest at 14.7 s and 18.6 s of 20 (7.9 s and 8.1 s of 12 without the
