@@ -178,3 +178,28 @@ def test_payload_compensation_equals_loaded_arm_gravity(justina, mass):
     loaded = robot.with_payload(profile.payload(mass))
     np.testing.assert_allclose(command.tau, loaded.gravity_torque(q), atol=1e-12)
     assert np.max(np.abs(command.tau - robot.gravity_torque(q))) > 0.05 * mass
+
+
+@pytest.mark.parametrize(
+    ("run", "expected"),
+    [
+        ({}, "tracking"),  # torque sources
+        ({"plant": {"actuators": {"set": "m6"}}}, "paper"),  # geared servos: the tracking PID hunts in the stiction
+        ({"estimator": {"friction": {"model": "m6"}}}, "paper"),
+        ({"estimator": {"method": "paper"}}, "paper"),  # the paper's experiment
+        ({"plant": {"actuators": {"set": "m6"}}, "controller": "tracking"}, "tracking"),  # named: kept
+    ],
+)
+def test_a_run_that_names_no_controller_tracks_on_torque_sources(run, expected) -> None:
+    from armscale.deploy.simulate import SimulationConfig, controller_of
+
+    assert controller_of(SimulationConfig.model_validate(run)) == expected
+
+
+def test_a_deployment_that_names_no_controller_runs_the_papers() -> None:
+    from armscale.deploy.config import DeploymentConfig
+
+    # Not yet tracking: the gateway's hold keeps PD + gravity's load, not the tracking integral's share of it.
+    assert DeploymentConfig().controller.controller == "paper"
+    named = DeploymentConfig.model_validate({"controller": {"controller": "tracking"}})
+    assert named.controller.controller == "tracking"
