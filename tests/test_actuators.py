@@ -265,7 +265,7 @@ def test_emulated_bus_runs_on_the_same_servo_models(justina, actuators):
         motor.set(ct.OPERATING_MODE, ct.OPERATING_MODE_CURRENT)
         motor.set(ct.GOAL_CURRENT, goal[motor.id])
         motor.set(ct.TORQUE_ENABLE, 1)
-        for _ in range(round(0.2 / emulator.plant.dt)):  # 0.2 s of the physics thread's ticks
+    for _ in range(round(0.2 / emulator.plant.dt)):  # 0.2 s of the physics thread's ticks
         emulator._tick()
     drift = np.abs(emulator.plant.q - q0)
     if actuators == "ideal":
