@@ -129,6 +129,7 @@ def test_a_calibrated_gesture_weighs_within_three_percent(calibrated: tuple[dict
     assert summary["covers_truth"] is True
     assert summary["settle_after_gesture_s"] is not None and summary["settle_after_gesture_s"] <= 3.0  # type: ignore[operator]
     assert summary["calibration"] == str(path)
+    assert "com_offset_m" not in summary  # the weighing takes the grasp point: no least-squares CoM beside it
     data = CalibrationData.load(path)  # type: ignore[arg-type]
     gain = summary["torque_constant_gain"]
     for j in data.joints:  # the fitted constants are the plant's, to a few percent (k and λ trade off)

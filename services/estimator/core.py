@@ -242,7 +242,9 @@ class MassEstimator:
         fit = (0.0, 0, None, None, None) if tracker is None else (
             tracker.held_kg, tracker.changes, tracker.last_change_kg, *tracker.com())
         if reason == "weighed" and mass is not None:
-            fit = (mass, *fit[1:])  # what the controller compensates: the weighed mass, once publishable
+            # What the controller compensates: the weighed mass, once publishable. No CoM beside it: the weighing
+            # takes the grasp point, and the least squares' CoM is a fit at rest under friction the mass was not.
+            fit = (mass, fit[1], fit[2], None, None)
         covers = self._tare_covered
         return EstimatorTick(
             sample.stamp_s, state.q, state.v, *self._smo_state(), tau_o, mass, std, reason, *fit,
