@@ -53,6 +53,7 @@ MSGPACK = "msgpack"
 METADATA_NAME = "armscale"
 DEPLOYMENT_ATTACHMENT = "deployment.json"
 TARE_ATTACHMENT = "tare.json"
+CALIBRATION_ATTACHMENT = "calibration.json"
 
 FAMILIES: dict[str, type[WireMessage]] = {
     "joint_state": JointState, "torque_command": TorqueCommand, "estimate/state": StateEstimate,
@@ -222,11 +223,14 @@ class McapRecorder:
         return channel_id
 
 
-def deployment_attachments(config_json: str, tare_path: Path | None) -> dict[str, tuple[str, bytes]]:
-    """The deployment and, when the estimator has one stored, its tare: what a replay weighs with."""
+def deployment_attachments(config_json: str, tare_path: Path | None,
+                           calibration_path: Path | None = None) -> dict[str, tuple[str, bytes]]:
+    """The deployment and, when the estimator has them stored, its tare and its servo calibration: what a replay
+    weighs with."""
     attachments = {DEPLOYMENT_ATTACHMENT: ("application/json", config_json.encode())}
-    if tare_path is not None and tare_path.is_file():
-        attachments[TARE_ATTACHMENT] = ("application/json", tare_path.read_bytes())
+    for name, path in ((TARE_ATTACHMENT, tare_path), (CALIBRATION_ATTACHMENT, calibration_path)):
+        if path is not None and path.is_file():
+            attachments[name] = ("application/json", path.read_bytes())
     return attachments
 
 

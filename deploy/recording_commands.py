@@ -29,7 +29,8 @@ def add_parsers(commands: argparse._SubParsersAction, client_options: ClientOpti
         "record", help="record every key of a running stack to an MCAP file (raw msgpack and ROS 2 channels)",
         description="Subscribe to every key of one robot and write it to FILE.mcap: the msgpack bytes with a JSON "
         "Schema per message family, plus ROS 2 JointState, mass and /tf channels that Foxglove and Rerun show as "
-        "they are. Until --duration or Ctrl-C.",
+        "they are. Until --duration or Ctrl-C. With --config, the deployment file the stack runs, it also stores that "
+        "deployment, its tare and its servo calibration, which armscale replay then weighs with.",
     )
     record.add_argument("file", type=Path, metavar="FILE.mcap", help="the recording to write (replaced if it exists)")
     record.add_argument("--duration", type=float, metavar="S", help="seconds to record (default: until Ctrl-C)")
@@ -70,7 +71,7 @@ def check_writable(path: Path | None, suffix: str, option: str) -> None:
 
 
 def record(args: argparse.Namespace) -> int:
-    from armscale.deploy.record import McapRecorder, record_for
+    from armscale.deploy.record import McapRecorder, deployment_attachments, record_for
     from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
 
     check_writable(args.file, ".mcap", "FILE")
@@ -79,9 +80,13 @@ def record(args: argparse.Namespace) -> int:
     config = _cli()._deployment(args)
     settings = config.zenoh if args.connect is None else config.zenoh.model_copy(update={"connect": [args.connect]})
     profile = load_profile(config.robot)
+    # Only a deployment the user named is the one the stack runs: the embedded defaults would mislead a replay.
+    attachments = None if args.config is None else deployment_attachments(
+        config.model_dump_json(), config.estimator_service.tare_path(config.robot),
+        config.estimator_service.calibration_path(config.robot))
     try:
         with open_session(settings) as session, McapRecorder(args.file, profile, load_robot(profile),
-                                                              {"source": "armscale record"}) as recorder:
+                                                              {"source": "armscale record"}, attachments) as recorder:
             sys.stderr.write(f"recording armscale/{config.robot}/** to {args.file} (Ctrl-C stops)\n")
             record_for(session, recorder, args.duration, progress=sys.stderr.isatty())
     except ZenohUnavailableError as e:

@@ -4,11 +4,15 @@ The samples go in as recorded (their order, stamps and sequence numbers), throug
 service's own :class:`SampleStream`, so a new gateway run or a gap restarts the estimate as it did
 live. The estimator is configured as the recorded deployment was (``deployment.json``, with its tare
 ``tare.json``, when the recording carries them), or from ``--config``; ``--method`` overrides the method.
-Nothing depends on the clock or on chance: the same file gives the same output.
+The controller's weighing gestures (``gesture/plan``) are followed where they came in the stream, and weighed
+with the recorded ``calibration.json`` when the recording carries one (else on the datasheets' constants, as
+an estimator with no calibration would). Nothing depends on the clock or on chance: the same file gives the
+same output.
 """
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import math
@@ -21,17 +25,27 @@ from mcap.reader import make_reader
 
 from armscale.deploy.config import DeploymentConfig
 from armscale.deploy.demo import smoothed_positions
-from armscale.deploy.record import DEPLOYMENT_ATTACHMENT, METADATA_NAME, MSGPACK, TARE_ATTACHMENT
+from armscale.deploy.record import (
+    CALIBRATION_ATTACHMENT,
+    DEPLOYMENT_ATTACHMENT,
+    METADATA_NAME,
+    MSGPACK,
+    TARE_ATTACHMENT,
+)
 from armscale.deploy.simulate_summary import Trace, summarize
-from armscale.services.estimator.core import EstimatorConfig
+from armscale.services.estimator.calibration import CalibrationData
+from armscale.services.estimator.core import EstimatorConfig, MassEstimator
 from armscale.services.estimator.stream import SampleStream, profile_estimator
 from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.reporter.reporter import Reporter
+from armscale.shared.gesture import WeighingGesture
 from armscale.shared.keys import Keys
 from armscale.shared.profiles import ProfileError, load_profile, load_robot
+from armscale.shared.robot_model import RobotModel
 from armscale.shared.schemas.codec import DecodeError, decode
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.estimate import MassEstimate
+from armscale.shared.schemas.gesture import GesturePlan
 from armscale.shared.schemas.joint_state import JointState
 from armscale.shared.schemas.report import MassReport
 
@@ -55,6 +69,8 @@ class Recording:
     live_estimates: list[MassEstimate] = field(default_factory=list)
     live_report: MassReport | None = None
     """The last mass report recorded."""
+    gesture_plans: list[tuple[int, GesturePlan]] = field(default_factory=list)
+    """The controller's gestures, each with how many joint_states came before it."""
     undecodable: int = 0
 
 
@@ -80,7 +96,7 @@ def read_recording(path: Path) -> Recording:
 
 
 def _read_messages(reader, recording: Recording, keys: Keys, n: int) -> None:
-    topics = [keys.joint_state, keys.torque_command, keys.estimate_mass, keys.mass]
+    topics = [keys.joint_state, keys.torque_command, keys.estimate_mass, keys.mass, keys.gesture_plan]
     # File order is arrival order, the order the live estimator took the samples in.
     for _, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
         if channel.message_encoding != MSGPACK:
@@ -94,6 +110,8 @@ def _read_messages(reader, recording: Recording, keys: Keys, n: int) -> None:
                     recording.desired[command.answers_seq] = command.q_desired
             elif channel.topic == keys.estimate_mass:
                 recording.live_estimates.append(decode(message.data, MassEstimate, n))
+            elif channel.topic == keys.gesture_plan:
+                recording.gesture_plans.append((len(recording.joint_states), decode(message.data, GesturePlan, n)))
             else:
                 recording.live_report = decode(message.data, MassReport, n)
         except DecodeError:
@@ -141,6 +159,9 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     tare = recording.attachments.get(TARE_ATTACHMENT) if config is None else None
     if tare is not None:
         estimator.tare = TareCorrection(robot, TareData.model_validate(json.loads(tare)))
+    calibration = recording.attachments.get(CALIBRATION_ATTACHMENT) if config is None else None
+    if calibration is not None and estimator.weighing is not None:
+        estimator.apply_calibration(CalibrationData.model_validate(json.loads(calibration)))
     stream = SampleStream(estimator, log)
     reporter = Reporter(profile.name, deployment.reporter)
     if true_mass_kg is None and "true_mass_kg" in recording.metadata:
@@ -153,7 +174,10 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     if not all_samples and recording.live_estimates:
         answered = {e.seq for e in recording.live_estimates}
         samples = [s for s in samples if s.seq in answered]
-    for message in samples:
+    plans = _plans_by_sample(recording, samples)
+    for index, message in enumerate(samples):
+        for plan in plans.pop(index, []):
+            _follow_plan(estimator, robot, plan)
         tick = stream.step(message)
         trace.t.append(message.stamp)
         trace.q_measured.append(np.array(message.q))
@@ -186,6 +210,34 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     summary["live_skipped_samples"] = _skipped(recording, samples[0].seq)
     summary.update(_live(recording, samples, trace))
     return ReplayResult(summary, trace, true_mass_kg)
+
+
+def _plans_by_sample(recording: Recording, samples: list[JointState]) -> dict[int, list[GesturePlan]]:
+    """Each gesture plan under the index in ``samples`` of the first one recorded after it (the live estimator
+    took it up between two samples)."""
+    position = {id(message): i for i, message in enumerate(recording.joint_states)}
+    recorded_at = [position[id(message)] for message in samples]  # increasing: samples keep the recorded order
+    plans: dict[int, list[GesturePlan]] = {}
+    for before, plan in recording.gesture_plans:
+        after = bisect.bisect_left(recorded_at, before)
+        if after < len(samples):
+            plans.setdefault(after, []).append(plan)
+    return plans
+
+
+def _follow_plan(estimator: MassEstimator, robot: RobotModel, plan: GesturePlan) -> None:
+    """What the live estimator does with a plan (services/estimator/weighing_requests.py): start weighing on it,
+    or drop it when the controller cut it short."""
+    weighing = estimator.weighing
+    if weighing is None:
+        return
+    if plan.aborted:
+        weighing.abort()
+        return
+    try:
+        estimator.start_gesture(WeighingGesture(plan.config, robot, np.array(plan.q0), plan.joints, plan.t0))
+    except ValueError as e:
+        log.warning("cannot weigh on the gesture of t0 %.3f s: %s", plan.t0, e)
 
 
 def _skipped(recording: Recording, start: int) -> int:

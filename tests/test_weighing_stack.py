@@ -3,6 +3,7 @@ controller's gesture planning, and one stack run (calibrate, then weigh) on the 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import subprocess
@@ -17,6 +18,8 @@ from stack_helpers import GRASP_POSE, free_port, plain_session, query_report, st
 from armscale.deploy.calibrate_command import request_gesture
 from armscale.deploy.client import SERVICES, StackClient
 from armscale.deploy.config import DeploymentConfig
+from armscale.deploy.record import McapRecorder, deployment_attachments
+from armscale.deploy.replay import read_recording, replay
 from armscale.deploy.supervisor import Supervisor
 from armscale.services.controller.gesture import START_LEAD_S, GestureScheduler
 from armscale.services.controller.trajectory import QuinticTrajectory
@@ -176,11 +179,20 @@ def test_calibrate_then_a_gesture_weighs_within_3_percent_on_the_sim_gateway_wit
         assert report["estimate_reason"] == "weighed" and report["calibration"] == str(stored), report
         assert report["stamp"] - end < 3.0, report
         assert abs(report["mass_kg"] - 0.25) <= 0.03 * 0.25, report
-        # Another mass, weighed as a user asks for it: armscale weigh.
+        # Another mass, weighed as a user asks for it (armscale weigh), recorded as armscale record --config does.
         assert client.send_payload(0.4).accepted
-        done = subprocess.run([sys.executable, "-m", "armscale.deploy.cli", "weigh", "--json", "--connect",
-                               f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120)
+        recording = tmp_path / "weigh.mcap"
+        attachments = deployment_attachments(config.model_dump_json(), None, stored)
+        with McapRecorder(recording, PROFILE, ROBOT, {"source": "test"}, attachments) as recorder, \
+                contextlib.ExitStack() as declared:
+            recorder.declare(session, declared)
+            done = subprocess.run([sys.executable, "-m", "armscale.deploy.cli", "weigh", "--json", "--connect",
+                                   f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, (done.stdout, done.stderr[-2000:])
         weighed = json.loads(done.stdout.splitlines()[-1])
         assert weighed["state"] == "settled" and weighed["estimate_reason"] == "weighed", weighed
         assert abs(weighed["mass_kg"] - 0.4) <= 0.03 * 0.4, weighed
+    # Replayed offline: the gesture followed from its plan, weighed with the recorded calibration, as live.
+    replayed = replay(read_recording(recording)).summary
+    assert replayed["final_reason"] == "weighed", replayed
+    assert abs(replayed["estimated_mass_kg"] - weighed["mass_kg"]) <= 0.005 * weighed["mass_kg"], replayed
