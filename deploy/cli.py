@@ -172,31 +172,26 @@ def build_parser() -> argparse.ArgumentParser:
         client = commands.add_parser(name, help=text, description=text)
         client.add_argument("--json", action="store_true", help="print each report as JSON (docs/interfaces.md)")
         _client_options(client)
-    tare = commands.add_parser(
-        "tare", help="weigh the empty gripper: record the arm's residual and subtract it from now on",
-        description="Queries armscale/<robot>/tare: the estimator records the empty arm while it is still, fits "
-        "what its model gets wrong, stores it in the deployment's [estimator_service] tare_file (if it names one) "
-        "and applies it near the poses it was taken at. Exit 1 when refused (an object held).",
-    )
-    tare_command.add_arguments(tare)
-    _client_options(tare)
-    calibrate = commands.add_parser(
-        "calibrate", help="calibrate the servos: a weighing gesture empty, one holding --reference-kg, and a fit",
-        description="Asks the controller for the weighing gesture twice (gripper empty, then holding the reference "
-        "mass: set by the command on the sim gateway, by you on a real arm) and armscale/<robot>/calibrate to keep "
-        "each as a pass, then to fit each swept joint's torque constant and friction scale, store them in the "
-        "deployment's [estimator_service] calibration_file (if it names one) and apply them. Exit 1 when refused.",
-    )
-    calibrate_command.add_arguments(calibrate)
-    _client_options(calibrate)
-    weigh = commands.add_parser(
-        "weigh", help="make the weighing gesture now and print the mass it weighed (servos with friction)",
-        description="Asks the controller for the weighing gesture (armscale/<robot>/gesture; asked again while the "
-        "arm still moves to a goal), waits for it to end and for the mass report after it to settle, and prints "
-        "it. Exit 1 when the gesture is refused or the report does not settle (it says why).",
-    )
-    weigh_command.add_arguments(weigh)
-    _client_options(weigh)
+    for name, module, summary, description in (
+        ("tare", tare_command, "weigh the empty gripper: record the arm's residual and subtract it from now on",
+         "Queries armscale/<robot>/tare: the estimator records the empty arm while it is still, fits "
+         "what its model gets wrong, stores it in the deployment's [estimator_service] tare_file (if it names one) "
+         "and applies it near the poses it was taken at. Exit 1 when refused (an object held)."),
+        ("calibrate", calibrate_command,
+         "calibrate the servos: a weighing gesture empty, one holding --reference-kg, and a fit",
+         "Asks the controller for the weighing gesture twice (gripper empty, then holding the reference "
+         "mass: set by the command on the sim gateway, by you on a real arm) and armscale/<robot>/calibrate to keep "
+         "each as a pass, then to fit each swept joint's torque constant and friction scale, store them in the "
+         "deployment's [estimator_service] calibration_file (if it names one) and apply them. Exit 1 when refused."),
+        ("weigh", weigh_command,
+         "make the weighing gesture now and print the mass it weighed (servos with friction)",
+         "Asks the controller for the weighing gesture (armscale/<robot>/gesture; asked again while the "
+         "arm still moves to a goal), waits for it to end and for the mass report after it to settle, and prints "
+         "it. Exit 1 when the gesture is refused or the report does not settle (it says why)."),
+    ):
+        command = commands.add_parser(name, help=summary, description=description)
+        module.add_arguments(command)
+        _client_options(command)
     goal = commands.add_parser(
         "goal", help="move the arm of the running stack to a pose",
         description="Query armscale/<robot>/goal: the controller accepts the goal and moves there on a quintic "

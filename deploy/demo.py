@@ -12,7 +12,7 @@ import socket
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -97,27 +97,23 @@ class _Recorder:
         return callback
 
     def latest(self, stream: str):
-        """The newest decodable message of ``stream``, or None."""
+        """The newest decodable message of ``stream`` (of its last few), or None."""
         with self.lock:
             recent = self.payloads[stream][-8:]
-        for data in reversed(recent):
-            try:
-                return decode(data, STREAMS[stream], self.n)
-            except DecodeError:
-                continue
-        return None
+        return next(self._decodable(stream, reversed(recent)), None)
 
     def decoded(self, stream: str) -> list:
         """Every decodable message of ``stream``, in arrival order (an undecodable one is left out)."""
         with self.lock:
             payloads = list(self.payloads[stream])
-        messages = []
+        return list(self._decodable(stream, payloads))
+
+    def _decodable(self, stream: str, payloads: Iterable[bytes]) -> Iterator:
         for data in payloads:
             try:
-                messages.append(decode(data, STREAMS[stream], self.n))
+                yield decode(data, STREAMS[stream], self.n)
             except DecodeError:
                 continue
-        return messages
 
 
 def on_a_port_of_its_own(config: DeploymentConfig) -> DeploymentConfig:
