@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rest before the gesture, s (default 1): an object just put in the gripper swings")
     parser.add_argument("--timeout", type=float, default=30.0, metavar="S",
                         help="how long after the gesture's end to wait for a settled report, s (default 30: on a "
-                        "loaded machine without real-time priority the weighing came 10 s after the gesture's planned end, measured once)")
+                        "loaded machine without real-time priority the weighing came 10 s after the gesture's "
+                        "planned end, measured once)")
     parser.add_argument("--json", action="store_true", help="print the final mass report as JSON")
 
 
