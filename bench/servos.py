@@ -12,8 +12,8 @@ and 0.5 kg at the grasp point, ``--duration`` s (default 12: the arm is at rest 
 * ``weighing``: ``rest`` (no gesture: the method's estimate within the bounds), ``gesture`` (the weighing
   gesture once at rest, datasheet torque constants: ``simulate --gesture``), ``calibrated`` (the gesture,
   weighed with a calibration taken on that seed's servos with 0.25 kg: ``simulate --calibrate``, once per
-  seed, then reused). Gesture runs last at least GESTURE_DURATION_S (the gesture ends at ≈12.7 s). The
-  method does not matter to a weighed mass, so the gesture rows run ``lsq`` only.
+  seed, then reused). Gesture runs last as long as simulate makes them (until 4 s after the gesture's end,
+  ≈16.7 s). The method does not matter to a weighed mass, so the gesture rows run ``lsq`` only.
 
 Columns, over the runs of a row (masses x seeds):
 
@@ -43,8 +43,6 @@ from armscale.deploy.simulate import SimulationConfig
 
 MASSES = (0.1, 0.25, 0.5)
 METHODS = ("lsq", "momentum", "paper")
-GESTURE_DURATION_S = 16.0
-"""Simulated seconds of a gesture run: the move, 1 s of rest, the two joints' sweeps (9.2 s), and 3 s to settle."""
 REFERENCE_KG = 0.25
 COLUMNS = [
     Column("servos", "servos"),
@@ -62,11 +60,11 @@ COLUMNS = [
 ]
 
 
-def _config(servos: str, bounds: str, weighing: str, method: str, mass: float, seed: int, duration: float,
+def _config(servos: str, bounds: str, weighing: str, method: str, mass: float, seed: int, duration: float | None,
             calibration: Path | None, controller: str | None) -> SimulationConfig:
     gesture = weighing != "rest"
     return SimulationConfig(
-        mass_kg=mass, seed=seed, duration_s=max(duration, GESTURE_DURATION_S) if gesture else duration,
+        mass_kg=mass, seed=seed, duration_s=None if gesture else duration,
         plant={"actuators": {"set": servos}}, estimator={"method": method, "friction": {"model": bounds}},
         gesture={"enabled": gesture}, calibration_file=calibration if weighing == "calibrated" else None,
         controller=controller,
@@ -76,8 +74,8 @@ def _config(servos: str, bounds: str, weighing: str, method: str, mass: float, s
 def calibrate_one(job: tuple[str, int, Path, str | None]) -> None:
     """Take seed's calibration of ``servos`` into ``path`` (the two passes of ``simulate --calibrate``)."""
     servos, seed, path, controller = job
-    config = _config(servos, servos, "calibrated", "lsq", REFERENCE_KG, seed, GESTURE_DURATION_S, path, controller)
-    run_quietly(config.model_copy(update={"calibrate": True, "duration_s": GESTURE_DURATION_S - 2}))
+    config = _config(servos, servos, "calibrated", "lsq", REFERENCE_KG, seed, None, path, controller)
+    run_quietly(config.model_copy(update={"calibrate": True}))
 
 
 def run_one(job: tuple[str, str, str, str, float, int, float, Path | None, str | None]) -> dict[str, Any]:
@@ -144,7 +142,7 @@ def main() -> None:
         jobs = [(s, b, w, m, mass, seed, args.duration, calibration.get((s, seed)), args.controller)
                 for s, b, w, m in rows_spec for mass, seed in per_row]
         print(f"{len(calibration)} calibrations, then {len(jobs)} runs of {args.duration:g} s "
-              f"({GESTURE_DURATION_S:g} s with the gesture) on {args.jobs} processes...", file=sys.stderr)
+              f"(to 4 s after the gesture with it) on {args.jobs} processes...", file=sys.stderr)
         t0 = time.perf_counter()
         parallel_map(calibrate_one, [(s, seed, path, args.controller) for (s, seed), path in calibration.items()],
                      args.jobs)

@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--com-offset", type=float, nargs=3, metavar=("X", "Y", "Z"),
                      help="object CoM in the grasp frame, m (default: the profile's grasp point)")
     run.add_argument("--goal", type=float, nargs="+", metavar="Q", help="goal pose, rad (default: the grasp pose)")
-    run.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
+    run.add_argument("--duration", type=float,
+                     help="simulated seconds (default 20; with the weighing gesture, until 4 s after its end)")
     run.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     run.add_argument("--noise-counts", type=int, help="encoder noise, ±counts (default: the profile's)")
     run.add_argument("--param-error", type=float, default=0.0, metavar="FRAC",
@@ -597,9 +598,12 @@ def _payload_changes(args: argparse.Namespace) -> list[tuple[float, float]]:
         if args.grasp_at is not None and args.release_at <= args.grasp_at:
             raise UsageError(f"--release-at {args.release_at} must come after --grasp-at {args.grasp_at}")
         changes.append((args.release_at, 0.0))
+    from armscale.deploy.simulate import DEFAULT_DURATION_S
+
+    duration = DEFAULT_DURATION_S if args.duration is None else args.duration
     for time_s, _ in changes:
-        if not 0.0 < time_s < args.duration:
-            raise UsageError(f"grasp and release times must be within the run (0, {args.duration}) s, got {time_s}")
+        if not 0.0 < time_s < duration:
+            raise UsageError(f"grasp and release times must be within the run (0, {duration:g}) s, got {time_s}")
     return changes
 
 

@@ -38,6 +38,7 @@ from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.estimator.weighing import PlateauWeigher, WindowEquation, fit_calibration
 from armscale.services.reporter.reporter import Reporter, ReporterConfig
 from armscale.shared.gesture import GestureConfig, WeighingGesture, gesture_joints
+from armscale.shared.payload import GraspPoint
 from armscale.shared.profiles import (
     DEFAULT_ROBOT,
     RobotProfile,
@@ -52,6 +53,11 @@ TARE_OF_THE_RUN = "the run's empty pass"
 """The tare ``--tare`` takes: stored nowhere, fitted on a pass over the same poses with nothing held."""
 CALIBRATION_OF_THE_RUN = "the run's calibration passes"
 """The calibration ``--calibrate`` takes when no file is named to store it in."""
+DEFAULT_DURATION_S = 20.0
+"""Simulated time of a run that names none, s (the arm rests at the grasp pose from about 5 s)."""
+AFTER_GESTURE_S = 4.0
+"""A run that makes the weighing gesture and names no duration lasts this long past its end, s: the weighed
+estimate is due within about 3 s of it (#11)."""
 class WeighingError(ValueError):
     """The weighing gesture or its calibration cannot be had in this run (one line, for the user)."""
 
@@ -81,7 +87,10 @@ class SimulationConfig(BaseModel):
         default=None, description="True object CoM in the grasp frame, m; default: the profile's grasp point."
     )
     goal: list[float] | None = Field(default=None, description="Goal pose, rad; default: the grasp pose.")
-    duration_s: float = Field(default=20.0, gt=0, le=3600, description="Simulated time, s.")
+    duration_s: float | None = Field(
+        default=None, gt=0, le=3600, description="Simulated time, s; default 20, and a run that makes the weighing "
+        "gesture lasts at least until 4 s after its end.",
+    )
     seed: int = Field(default=0, ge=0, description="Noise seed.")
     noise_counts: int | None = Field(default=None, ge=0, le=1000, description="Encoder noise, ±counts.")
     param_error: float = Field(
@@ -213,7 +222,8 @@ def _calibration(config: SimulationConfig, progress: Progress | None) -> tuple[C
         equations = _run(calibrating, tare=None, record_tare=False, calibration=None, progress=progress,
                          label=label).gesture_equations
         if not equations:
-            raise WeighingError(f"the calibration gesture did not end within --duration {config.duration_s:g} s")
+            raise WeighingError("the calibration gesture gave no plateau windows to fit" if config.duration_s is None
+                                else f"the calibration gesture did not end within --duration {config.duration_s:g} s")
         passes.append((equations, mass))
     friction = config.estimator.friction
     servos = friction.servos or profile.servos or []
@@ -273,12 +283,12 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
     reporter = Reporter(profile.name, ReporterConfig())
     events: list[dict[str, object]] = []
     trace = Trace()
-    steps = round(config.duration_s / plant.dt)
     changes = sorted(config.payload_changes)
     per_second = round(1.0 / plant.dt)
     gesture: WeighingGesture | None = None
     gesture_controller: TrackingController | None = None
     gesture_start_s = trajectory.t0 + trajectory.duration + config.gesture.settle_s
+    steps = round(_duration(config, gesture_start_s, nominal, grasp, goal) / plant.dt)
     for step in range(steps):
         if progress is not None and step % per_second == 0:
             progress("tare pass (empty gripper)" if record_tare else label, step / steps)
@@ -363,6 +373,17 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
         summary.update(gesture_summary(trace, gesture, estimator, final_mass))
     recorded = estimator.finish_tare(profile.name) if record_tare else None
     return SimulationResult(config, profile, trace, summary, recorded, estimator.gesture_equations, calibration)
+
+
+def _duration(config: SimulationConfig, gesture_start_s: float, robot: RobotModel, grasp: GraspPoint,
+              goal: np.ndarray) -> float:
+    """The run's simulated time, s: the one named, else DEFAULT_DURATION_S, stretched for the weighing gesture."""
+    if config.duration_s is not None:
+        return config.duration_s
+    if not config.weighs:
+        return DEFAULT_DURATION_S
+    gesture = WeighingGesture(config.gesture, robot, goal, gesture_joints(config.gesture, robot, grasp, goal), 0.0)
+    return max(DEFAULT_DURATION_S, gesture_start_s + gesture.duration + AFTER_GESTURE_S)
 
 
 def controller_of(config: SimulationConfig) -> str:

@@ -118,7 +118,7 @@ def test_windows_from_where_the_gateway_held_the_arm_to_their_plateaus_end_are_l
 def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object], object]:
     """A calibrated run (seed 4) at 0.1 kg, its calibration stored in a file."""
     path = tmp_path_factory.mktemp("calibration") / "justina.json"
-    result = run(SimulationConfig(**M6, mass_kg=0.1, seed=4, calibrate=True, calibration_file=path, duration_s=16))
+    result = run(SimulationConfig(**M6, mass_kg=0.1, seed=4, calibrate=True, calibration_file=path))
     return result.summary, path
 
 
@@ -138,8 +138,7 @@ def test_a_calibrated_gesture_weighs_within_three_percent(calibrated: tuple[dict
 
 def test_a_stored_calibration_is_reused_and_checked(calibrated: tuple[dict[str, object], object], tmp_path) -> None:
     _, path = calibrated
-    heavier = run(SimulationConfig(**M6, mass_kg=0.5, seed=4, gesture={"enabled": True}, calibration_file=path,
-                                   duration_s=16)).summary
+    heavier = run(SimulationConfig(**M6, mass_kg=0.5, seed=4, gesture={"enabled": True}, calibration_file=path)).summary
     assert heavier["report_state"] == "settled" and abs(heavier["error_pct"]) <= 3.0  # type: ignore[arg-type]
     data = json.loads(path.read_text())  # type: ignore[union-attr]
     data["friction_model"] = "m5"
@@ -159,13 +158,13 @@ def test_a_wrong_belief_is_not_handed_back(calibrated: tuple[dict[str, object], 
     (the plateaus' friction has a known sign, whatever the controller assumed)."""
     _, path = calibrated
     summary = run(SimulationConfig(**M6, mass_kg=0.25, seed=4, believed_mass_kg=believed, gesture={"enabled": True},
-                                   calibration_file=path, duration_s=16)).summary
+                                   calibration_file=path)).summary
     assert summary["report_state"] == "settled" and abs(summary["error_pct"]) <= 3.0  # type: ignore[arg-type]
 
 
 def test_without_calibration_the_gesture_is_honest() -> None:
     """Datasheet constants, ±10% off: the weighed mass's ±2σ holds the truth, or no mass settles."""
-    summary = run(SimulationConfig(**M6, mass_kg=0.25, seed=1, gesture={"enabled": True}, duration_s=16)).summary
+    summary = run(SimulationConfig(**M6, mass_kg=0.25, seed=1, gesture={"enabled": True})).summary
     assert summary["weighed_kg"] is not None
     assert abs(summary["weighed_kg"] - 0.25) <= 2 * summary["weighed_std_kg"]  # type: ignore[operator]
     assert summary["report_state"] != "settled" or summary["covers_truth"] is True
