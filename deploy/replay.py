@@ -38,10 +38,8 @@ from armscale.services.estimator.core import EstimatorConfig, MassEstimator
 from armscale.services.estimator.stream import SampleStream, profile_estimator
 from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.reporter.reporter import Reporter
-from armscale.shared.gesture import WeighingGesture
 from armscale.shared.keys import Keys
 from armscale.shared.profiles import ProfileError, load_profile, load_robot
-from armscale.shared.robot_model import RobotModel
 from armscale.shared.schemas.codec import DecodeError, decode
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.estimate import MassEstimate
@@ -177,7 +175,7 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     plans = _plans_by_sample(recording, samples)
     for index, message in enumerate(samples):
         for plan in plans.pop(index, []):
-            _follow_plan(estimator, robot, plan)
+            _follow_plan(estimator, plan)
         tick = stream.step(message)
         trace.t.append(message.stamp)
         trace.q_measured.append(np.array(message.q))
@@ -225,17 +223,12 @@ def _plans_by_sample(recording: Recording, samples: list[JointState]) -> dict[in
     return plans
 
 
-def _follow_plan(estimator: MassEstimator, robot: RobotModel, plan: GesturePlan) -> None:
-    """What the live estimator does with a plan (services/estimator/weighing_requests.py): start weighing on it,
-    or drop it when the controller cut it short."""
-    weighing = estimator.weighing
-    if weighing is None:
-        return
-    if plan.aborted:
-        weighing.abort()
+def _follow_plan(estimator: MassEstimator, plan: GesturePlan) -> None:
+    """The live estimator's step on a plan (``MassEstimator.follow_plan``), where it can weigh at all."""
+    if estimator.weighing is None:
         return
     try:
-        estimator.start_gesture(WeighingGesture(plan.config, robot, np.array(plan.q0), plan.joints, plan.t0))
+        estimator.follow_plan(plan)
     except ValueError as e:
         log.warning("cannot weigh on the gesture of t0 %.3f s: %s", plan.t0, e)
 

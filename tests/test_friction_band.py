@@ -168,3 +168,22 @@ def test_a_weighing_gesture_forgets_the_rest_before_it(justina):
     assert estimator.band.bounds.high_kg < 0.25  # the empty arm's rest: 0.25 kg is not possible
     estimator.start_gesture(WeighingGesture(GestureConfig(), robot, q, [3, 5], 1.0))
     assert estimator.band.bounds is None
+
+
+def test_an_aborted_plan_drops_its_own_gesture_only(justina) -> None:
+    """A plan aborted after a newer gesture began (live, or in a replay) leaves the newer one be recorded."""
+    from armscale.services.estimator.config import EstimatorConfig
+    from armscale.services.estimator.stream import profile_estimator
+    from armscale.shared.gesture import GestureConfig
+    from armscale.shared.schemas.gesture import GesturePlan
+
+    profile, robot = justina
+    estimator = profile_estimator(profile, robot, EstimatorConfig(friction=FrictionBoundsConfig(model="m6")), 1 / H)
+    first = GesturePlan(t0=1.0, q0=list(profile.grasp_pose), joints=[5, 3], config=GestureConfig())
+    newer = first.model_copy(update={"t0": 20.0})
+    assert estimator.follow_plan(first) is not None and estimator.follow_plan(newer) is not None
+    assert estimator.weighing is not None
+    assert estimator.follow_plan(first.model_copy(update={"aborted": True})) is None
+    assert estimator.weighing.running
+    estimator.follow_plan(newer.model_copy(update={"aborted": True}))
+    assert not estimator.weighing.running

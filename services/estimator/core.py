@@ -43,6 +43,7 @@ from armscale.shared.gesture import WeighingGesture
 from armscale.shared.joint_sample import JointSample
 from armscale.shared.payload import GraspPoint
 from armscale.shared.robot_model import RobotModel
+from armscale.shared.schemas.gesture import GesturePlan
 
 METHODS: tuple[str, ...] = tuple(REGISTRY)
 """The values ``EstimatorConfig.method`` takes, the default first."""
@@ -149,6 +150,18 @@ class MassEstimator:
             # (a calibration's empty pass, an object swapped at rest, where no grasp shows). Those blocks in the
             # intersection gave 0-0.10 kg for 0.25 after a calibration on the emulated bus.
             self.band.reset()
+
+    def follow_plan(self, plan: GesturePlan) -> WeighingGesture | None:
+        """What a controller's ``gesture/plan`` asks of the estimator (live, and in a replay): weigh on the gesture it
+        describes from now on (returned), or, aborted, drop it if it is the one being recorded (None). ValueError
+        (one line) when the gesture cannot be weighed on."""
+        if plan.aborted:
+            if self.weighing is not None:
+                self.weighing.abort(plan.t0)
+            return None
+        gesture = WeighingGesture(plan.config, self.robot, np.array(plan.q0), plan.joints, plan.t0)
+        self.start_gesture(gesture)
+        return gesture
 
     @property
     def gesture_equations(self) -> list[WindowEquation] | None:

@@ -117,9 +117,11 @@ class GestureWeighing:
         """What the gesture that ended gave (:meth:`WeighingJob.run`): from now on the estimate is ``weighed``."""
         self.equations, self.weighed = equations, weighed
 
-    def abort(self) -> None:
-        """Drop the gesture being recorded, cut short by the controller: nothing is weighed on it."""
-        self._gesture, self._recording = None, GestureRecording.empty()
+    def abort(self, t0: float) -> None:
+        """Drop the gesture of ``t0`` if it is the one being recorded, cut short by the controller: nothing is weighed
+        on it (a plan aborted late, after a newer gesture began, leaves the newer one be)."""
+        if self._gesture is not None and self._gesture.t0 == t0:
+            self._gesture, self._recording = None, GestureRecording.empty()
 
     def estimate(self, estimate: Estimate, still: bool) -> Estimate:
         """While the gesture runs, no mass (``weighing``); after it, what it weighed (``weighed``) while still."""

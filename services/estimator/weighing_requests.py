@@ -124,18 +124,16 @@ class WeighingRequests:
 
     def on_plan(self, plan: GesturePlan) -> None:
         """Start weighing on the gesture ``plan`` describes, or drop it when it was aborted."""
-        if plan.aborted:
+        try:
+            gesture = self.estimator.follow_plan(plan)
+        except ValueError as e:
+            self.log.warning("cannot weigh on the gesture of t0 %.3f s: %s", plan.t0, e)
+            return
+        if gesture is None:  # aborted: a pass waiting on it is answered now (its gesture may have ended already)
             if self._gesture is not None and self._gesture.t0 == plan.t0:
-                self._weighing_of_estimator().abort()
                 self._gesture = None
                 self._end_wait_for(plan.t0, "the gesture was cut short (a new goal, or the state stream resumed)",
                                    cut_short=True)
-            return
-        try:
-            gesture = WeighingGesture(plan.config, self.robot, plan.q0, plan.joints, plan.t0)
-            self.estimator.start_gesture(gesture)
-        except ValueError as e:
-            self.log.warning("cannot weigh on the gesture of t0 %.3f s: %s", plan.t0, e)
             return
         self._gesture, self._latest_t0 = gesture, gesture.t0
         self.log.info("weighing gesture: joints %s from t0 %.3f s to %.3f s", plan.joints, plan.t0, gesture.end_s)
