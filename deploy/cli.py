@@ -144,7 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="where to write the plot (default armscale_demo.png)")
     demo.add_argument("--tare-file", type=Path, metavar="FILE",
                       help="weigh with the tare stored in FILE (default: no tare, whatever the deployment names)")
-    demo.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every key of the run to an MCAP file")
+    demo.add_argument("--record", type=Path, metavar="FILE.mcap",
+                      help="record every key of the run to an MCAP file; with --calibrate, the calibration taken is "
+                           "kept beside it (FILE.calibration.json, replaced) and attached, for armscale replay")
     demo.add_argument("--calibrate", type=float, metavar="KG",
                       help="once at rest, calibrate the servos with a KG reference mass (armscale calibrate; the demo "
                       "sets it on either gateway), then weigh --mass with the gesture (needs --actuators m1..m6)")
@@ -429,6 +431,8 @@ def _demo(args: argparse.Namespace) -> int:
                                                record=args.record, calibrate_kg=args.calibrate))
     except (ZenohUnavailableError, StackUnavailableError) as e:
         raise UsageError(str(e)) from e
+    except ValidationError as e:  # the calibration kept beside --record: its name is too long for the estimates
+        raise UsageError(f"--record: {_describe(e)}") from e
     except DemoRefusedError as e:
         sys.stderr.write(f"armscale demo: {e}\n")
         return EXIT_REJECTED

@@ -25,6 +25,7 @@ from armscale.deploy.config import DeploymentConfig
 from armscale.deploy.emulated_bus import EmulatedBus
 from armscale.deploy.simulate_summary import Trace, summarize
 from armscale.deploy.supervisor import Supervisor
+from armscale.services.estimator.service import EstimatorServiceConfig
 from armscale.shared.keys import Keys
 from armscale.shared.profiles import load_profile, load_robot
 from armscale.shared.schemas.codec import DecodeError, decode
@@ -59,7 +60,9 @@ class DemoOptions:
     """The tare to weigh with (loaded, and replaced if one is taken meanwhile); None: none, whatever the deployment
     names, so that a demo's result never depends on a tare some earlier run left."""
     record: Path | None = None
-    """An MCAP file to record every key of the run to (``armscale record``'s format)."""
+    """An MCAP file to record every key of the run to (``armscale record``'s format). With ``calibrate_kg``, the
+    calibration the run takes is kept beside it (:func:`calibration_beside`) and attached to it, so that a replay
+    weighs as the run did."""
     calibrate_kg: float | None = None
     """Calibrate the servos first (``armscale calibrate`` with this reference mass, set by the demo on either
     gateway), then hold ``mass_kg`` and weigh it with the gesture. None: no calibration, whatever the deployment
@@ -128,6 +131,12 @@ def on_a_port_of_its_own(config: DeploymentConfig) -> DeploymentConfig:
     return DeploymentConfig.model_validate(data)
 
 
+def calibration_beside(record: Path) -> Path:
+    """Where a recorded demo keeps the calibration it takes: ``run.mcap`` -> ``run.calibration.json`` (its
+    estimates name it; pydantic's ValidationError when that name is too long for the wire)."""
+    return record.with_suffix(".calibration.json")
+
+
 def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object]:
     """Run the demo and return its summary (the fields of ``armscale simulate --json``)."""
     profile = load_profile(config.robot)
@@ -136,7 +145,12 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
         sys.stderr.write(f"  weighing without the deployment's tare ({config.estimator_service.tare_file}); "
                          "--tare-file uses one\n")
     config.estimator_service.tare_file = options.tare_file
-    config.estimator_service.calibration_file = None
+    kept = None
+    if options.record is not None and options.calibrate_kg is not None:
+        kept = calibration_beside(options.record.resolve())
+        kept.unlink(missing_ok=True)  # the recording is replaced, and so is what an earlier one kept beside it
+    config.estimator_service = EstimatorServiceConfig.model_validate(
+        {**config.estimator_service.model_dump(), "calibration_file": kept})
     keys = Keys(config.robot)
     n = len(profile.grasp_pose)
     recorder = _Recorder(n)
@@ -196,14 +210,17 @@ def _drive(stack: ExitStack, config: DeploymentConfig, goal: list[float], keys: 
 
 
 def _record(stack: ExitStack, session: zenoh.Session, config: DeploymentConfig, options: DemoOptions) -> None:
-    from armscale.deploy.record import McapRecorder, deployment_attachments
+    from armscale.deploy.record import CALIBRATION_ATTACHMENT, McapRecorder, deployment_attachments
 
     assert options.record is not None
     profile = load_profile(config.robot)
     metadata = {"source": "armscale demo", "true_mass_kg": repr(options.mass_kg), "gateway": options.gateway,
                 "method": config.estimator.method}
     attachments = deployment_attachments(config.model_dump_json(), config.estimator_service.tare_path(config.robot))
-    recorder = stack.enter_context(McapRecorder(options.record, profile, load_robot(profile), metadata, attachments))
+    calibration = config.estimator_service.calibration_file
+    at_end = {} if calibration is None else {CALIBRATION_ATTACHMENT: calibration}
+    recorder = stack.enter_context(McapRecorder(options.record, profile, load_robot(profile), metadata, attachments,
+                                                at_end))
     recorder.declare(session, stack)
 
 

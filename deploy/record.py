@@ -104,10 +104,13 @@ class McapRecorder:
         profile, robot: the robot recorded (joint names, grasp frame, URDF for the mirrors).
         metadata: more ``armscale`` metadata entries (strings).
         attachments: name -> (media type, bytes), e.g. the deployment and its tare.
+        attached_at_end: name -> a JSON file attached when the recording ends, if it exists then (a calibration
+            taken during the recording).
     """
 
     def __init__(self, path: Path, profile: RobotProfile, robot: RobotModel, metadata: dict[str, str] | None = None,
-                 attachments: dict[str, tuple[str, bytes]] | None = None) -> None:
+                 attachments: dict[str, tuple[str, bytes]] | None = None,
+                 attached_at_end: dict[str, Path] | None = None) -> None:
         self.path = path
         self.keys = Keys(profile.name)
         self.mirror = Ros2Mirror(profile, robot)
@@ -117,6 +120,7 @@ class McapRecorder:
             "started_at_unix_ns": str(time.time_ns()), **(metadata or {}),
         }
         self.attachments = dict(attachments or {})
+        self.attached_at_end = dict(attached_at_end or {})
         self.stats = RecordingStats()
         self._queue: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self._stream: BinaryIO | None = None
@@ -147,6 +151,11 @@ class McapRecorder:
         if self._thread is not None:
             self._thread.join()
         assert self._writer is not None and self._stream is not None
+        now = time.time_ns()
+        for name, path in self.attached_at_end.items():
+            if path.is_file():
+                self._writer.add_attachment(create_time=now, log_time=now, name=name, media_type="application/json",
+                                            data=path.read_bytes())
         self._writer.finish()
         self._stream.close()
         if self._error is not None:

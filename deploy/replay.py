@@ -157,9 +157,10 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     tare = recording.attachments.get(TARE_ATTACHMENT) if config is None else None
     if tare is not None:
         estimator.tare = TareCorrection(robot, TareData.model_validate(json.loads(tare)))
-    calibration = recording.attachments.get(CALIBRATION_ATTACHMENT) if config is None else None
-    if calibration is not None and estimator.weighing is not None:
-        estimator.apply_calibration(CalibrationData.model_validate(json.loads(calibration)))
+    attached = recording.attachments.get(CALIBRATION_ATTACHMENT) if config is None else None
+    calibration = None
+    if attached is not None and estimator.weighing is not None:
+        calibration = CalibrationData.model_validate(json.loads(attached))
     stream = SampleStream(estimator, log)
     reporter = Reporter(profile.name, deployment.reporter)
     if true_mass_kg is None and "true_mass_kg" in recording.metadata:
@@ -173,7 +174,11 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
         answered = {e.seq for e in recording.live_estimates}
         samples = [s for s in samples if s.seq in answered]
     plans = _plans_by_sample(recording, samples)
+    calibrated_from = _calibrated_from(recording) if calibration is not None else None
     for index, message in enumerate(samples):
+        if calibrated_from is not None and message.seq >= calibrated_from:
+            estimator.apply_calibration(calibration)
+            calibrated_from = None
         for plan in plans.pop(index, []):
             _follow_plan(estimator, plan)
         tick = stream.step(message)
@@ -208,6 +213,15 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     summary["live_skipped_samples"] = _skipped(recording, samples[0].seq)
     summary.update(_live(recording, samples, trace))
     return ReplayResult(summary, trace, true_mass_kg)
+
+
+def _calibrated_from(recording: Recording) -> int | None:
+    """The seq from which the live estimator weighed with the recorded calibration: where its estimates first name
+    one (a calibration taken during the recording, as a demo's), the start when none were recorded, or None when
+    they never named one (the live estimator did not load it)."""
+    if not recording.live_estimates:
+        return 0
+    return next((e.seq for e in recording.live_estimates if e.calibration != "none"), None)
 
 
 def _plans_by_sample(recording: Recording, samples: list[JointState]) -> dict[int, list[GesturePlan]]:

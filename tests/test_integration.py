@@ -20,6 +20,7 @@ from armscale.deploy.config import DeploymentConfig, load_config
 from armscale.deploy.demo import DemoOptions, run_demo
 from armscale.deploy.replay import read_recording, replay
 from armscale.deploy.supervisor import Supervisor
+from armscale.services.estimator.calibration import CalibrationData
 from armscale.shared.zenoh_session import open_session
 
 DEPLOY_DIR = Path(__file__).resolve().parent.parent / "deploy"
@@ -322,15 +323,23 @@ def test_demo_on_the_emulated_dynamixel_bus_is_accurate_and_replays(tmp_path):
     assert abs(replayed["estimated_mass_kg"] - live) <= 0.005 * live, replayed
 
 
-def test_a_calibrated_demo_on_emulated_m6_servos_weighs_within_3_percent():
-    """``armscale demo --gateway dynamixel --actuators m6 --calibrate 0.25``: the bus (in a process of its own)
-    has BAM's m6 friction and torque constants up to 10% off; the calibration's two passes on it, then the
-    gesture weighs 0.25 kg, and the report is settled within 3%, with bounds that hold the mass."""
+def test_a_calibrated_demo_on_emulated_m6_servos_weighs_within_3_percent(tmp_path):
+    """``armscale demo --gateway dynamixel --actuators m6 --calibrate 0.25 --record``: the bus (in a process of its
+    own) has BAM's m6 friction and torque constants up to 10% off; the calibration's two passes on it, then the
+    gesture weighs 0.25 kg, and the report is settled within 3%, with bounds that hold the mass. The calibration
+    is kept beside the recording and in it, and the replay weighs with it from where the live estimator did."""
+    recording = tmp_path / "calibrated.mcap"
+    stale = tmp_path / "calibrated.calibration.json"
+    stale.write_text("not a calibration: an earlier run's leftover, replaced")
     summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", actuators="m6",
-                                                              calibrate_kg=0.25, live=False))
+                                                              calibrate_kg=0.25, live=False, record=recording))
     assert summary["report_state"] == "settled" and summary["final_reason"] == "weighed", summary
     assert abs(summary["error_pct"]) <= 3.0, summary
     assert summary["low_kg"] <= 0.25 <= summary["high_kg"], summary
+    assert summary["calibration"] == str(stale) and CalibrationData.load(stale).reference_kg == 0.25
+    replayed = replay(read_recording(recording)).summary
+    live = replayed["live_estimated_mass_kg"]
+    assert abs(replayed["estimated_mass_kg"] - live) <= 0.005 * live, replayed
 
 
 def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_mass():
