@@ -213,10 +213,14 @@ def _calibration(config: SimulationConfig, progress: Progress | None) -> tuple[C
             raise WeighingError(str(error)) from error
     profile, robot = prepare(config)
     passes: list[tuple[list[WindowEquation], float]] = []
-    for mass in (0.0, config.reference_kg):
+    for number, mass in enumerate((0.0, config.reference_kg), 1):
+        # The same servos (the seed's), with noise of their own: a real arm's is new at every gesture. With the
+        # run's own noise, calibration and weighing shared it and partly cancelled it (m6, seeds 0-9: 2.2% worst
+        # then; what this gives is in the README).
         calibrating = config.model_copy(update={
             "mass_kg": mass, "tare": False, "calibrate": False,
             "gesture": config.gesture.model_copy(update={"enabled": True}),
+            "plant": config.plant.model_copy(update={"noise_stream": config.plant.noise_stream + number}),
         })
         label = f"calibration pass ({'empty gripper' if mass == 0 else f'holding {mass:g} kg'})"
         equations = _run(calibrating, tare=None, record_tare=False, calibration=None, progress=progress,

@@ -110,6 +110,25 @@ def test_torque_constants_are_seeded_and_within_the_spread():
     np.testing.assert_array_equal(TorqueConstants(7, 0.0, np.random.default_rng(0)).gain, np.ones(7))
 
 
+def test_a_noise_stream_is_new_noise_on_the_same_servos(justina):
+    """simulate's calibration passes: the seed's servos (torque constants), other sensor noise."""
+    profile, robot = justina
+
+    def readings(stream: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        config = profile_plant_config(profile, PlantConfig(actuators=ActuatorConfig(set="m6"), noise_stream=stream),
+                                      seed=3)
+        arm = SimulatedArm(robot, profile.payload(0.25), config)
+        arm.reset(np.array(profile.grasp_pose))
+        samples = [arm.step(np.full(robot.n, 0.3)) for _ in range(50)]
+        return (arm.servos.torque_constants.gain, np.array([s.q for s in samples]),
+                np.array([s.tau_applied for s in samples]))
+
+    gain0, q0, tau0 = readings(0)
+    gain1, q1, tau1 = readings(1)
+    np.testing.assert_array_equal(gain0, gain1)
+    assert not np.array_equal(q0, q1) and not np.array_equal(tau0, tau1)
+
+
 def test_present_current_is_quantized_and_noisy_within_its_counts():
     step = np.array([0.00336 * 8.4 / 5.2, 0.00336 * 6.0 / 4.1])
     sensor = CurrentSensor(step, noise_counts=2, rng=np.random.default_rng(0))

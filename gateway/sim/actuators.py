@@ -43,6 +43,14 @@ class ActuatorConfig(BaseModel):
     seed: int = Field(default=0, ge=0, description="Seed of the torque constants and the current noise.")
 
 
+def noise_rng(seed: int, part: int, stream: int) -> np.random.Generator:
+    """The generator of one sensor's noise (``part``: 0 the encoder, 2 Present Current) in ``stream`` of ``seed``;
+    stream 0 is the seed's own, as it always was (the ideal plant's figures stay digit for digit)."""
+    if stream == 0:
+        return np.random.default_rng(seed if part == 0 else [seed, part])
+    return np.random.default_rng([seed, part, stream])
+
+
 class TorqueConstants:
     """True torque per nominal torque (n,), 1 + U(−spread, spread) per joint, seeded."""
 
@@ -73,7 +81,7 @@ class JointActuators:
     current sensor to emulate.
     """
 
-    def __init__(self, config: ActuatorConfig, n: int) -> None:
+    def __init__(self, config: ActuatorConfig, n: int, noise_stream: int = 0) -> None:
         if config.set == "ideal":
             raise ServoError("ideal actuators have no servo model")
         if config.servos is None:
@@ -95,5 +103,5 @@ class JointActuators:
         self.current = CurrentSensor(
             np.array([d.current_unit_a * d.torque_constant_nm_per_a for d in drives if d is not None]),
             config.current_noise_counts,
-            np.random.default_rng([config.seed, 2]),
+            noise_rng(config.seed, 2, noise_stream),
         )

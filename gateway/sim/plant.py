@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from armscale.gateway.sim.actuators import ActuatorConfig, JointActuators
+from armscale.gateway.sim.actuators import ActuatorConfig, JointActuators, noise_rng
 from armscale.shared.joint_sample import JointSample
 from armscale.shared.payload import Payload
 from armscale.shared.profiles import RobotProfile
@@ -48,7 +48,12 @@ class PlantConfig(BaseModel):
         default=0.229 * 2 * 3.141592653589793 / 60, gt=0, le=1.0,
         description="Resolution of the motors' own velocity reading, rad/s (Dynamixel: 0.229 rev/min).",
     )
-    seed: int = Field(default=0, ge=0, description="Seed of the sensor noise.")
+    seed: int = Field(default=0, ge=0, description="Seed of the sensor noise and of the servos' torque constants.")
+    noise_stream: int = Field(
+        default=0, ge=0, le=1000, description="Which of the seed's independent streams the sensor noise (encoder, "
+        "Present Current) draws: 0, the seed's own; the servos stay the seed's whatever the stream. A real arm's "
+        "noise is new at every gesture, so simulate's calibration passes take the next two.",
+    )
     actuators: ActuatorConfig = Field(
         default_factory=ActuatorConfig, description="Servo models per joint; default: ideal torque sources."
     )
@@ -126,13 +131,14 @@ class SimulatedArm:
     def __init__(self, robot: RobotModel, payload: Payload, config: PlantConfig) -> None:
         self.config = config
         self.empty_robot = robot
-        self.servos = None if config.actuators.set == "ideal" else JointActuators(config.actuators, robot.n)
+        self.servos = None if config.actuators.set == "ideal" else JointActuators(config.actuators, robot.n,
+                                                                                   config.noise_stream)
         self.robot = self._loaded(payload)
         self.payload = payload
         self.dt = 1.0 / config.sample_rate_hz
         self.actuator = TorqueActuator(self.robot.effort_limit, config.torque_bits)
         self.encoder = PositionEncoder(
-            config.position_counts_per_rev, config.position_noise_counts, np.random.default_rng(config.seed)
+            config.position_counts_per_rev, config.position_noise_counts, noise_rng(config.seed, 0, config.noise_stream)
         )
         self.q = np.zeros(self.robot.n)
         self.v = np.zeros(self.robot.n)
