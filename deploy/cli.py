@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="joints to sweep, 0-based (default: the two most distal the object loads)")
     weigh.add_argument("--gesture-speed", type=float, metavar="RAD_S", help="sweep speed, rad/s (default 0.2)")
     weigh.add_argument("--calibrate", action="store_true",
-                       help="calibrate the servos first (the gesture with the gripper empty, then holding "
+                       help="calibrate the servos first (two gestures with the gripper empty, then two holding "
                             "--reference-kg), then run with the gesture, weighing with that calibration")
     weigh.add_argument("--reference-kg", type=float, default=0.25, metavar="KG",
                        help="the calibration's reference mass, kg (default 0.25)")

@@ -15,6 +15,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from armscale.deploy.calibrate_command import GESTURES
 from armscale.deploy.simulate_summary import (
     Trace,
     com_summary,
@@ -213,21 +214,26 @@ def _calibration(config: SimulationConfig, progress: Progress | None) -> tuple[C
             raise WeighingError(str(error)) from error
     profile, robot = prepare(config)
     passes: list[tuple[list[WindowEquation], float]] = []
-    for number, mass in enumerate((0.0, config.reference_kg), 1):
-        # The same servos (the seed's), with noise of their own: a real arm's is new at every gesture. With the
-        # run's own noise, calibration and weighing shared it and partly cancelled it (m6, seeds 0-9: 2.2% worst
-        # then; what this gives is in the README).
-        calibrating = config.model_copy(update={
-            "mass_kg": mass, "tare": False, "calibrate": False,
-            "gesture": config.gesture.model_copy(update={"enabled": True}),
-            "plant": config.plant.model_copy(update={"noise_stream": config.plant.noise_stream + number}),
-        })
-        label = f"calibration pass ({'empty gripper' if mass == 0 else f'holding {mass:g} kg'})"
-        equations = _run(calibrating, tare=None, record_tare=False, calibration=None, progress=progress,
-                         label=label).gesture_equations
-        if not equations:
-            raise WeighingError("the calibration gesture gave no plateau windows to fit" if config.duration_s is None
-                                else f"the calibration gesture did not end within --duration {config.duration_s:g} s")
+    for number, mass in enumerate((0.0, config.reference_kg)):
+        equations = []
+        for gesture in range(GESTURES):  # as many gestures a pass as `armscale calibrate` makes
+            # The same servos (the seed's), with noise of their own: a real arm's is new at every gesture. With the
+            # run's own noise, calibration and weighing shared it and partly cancelled it (the README says how much).
+            stream = config.plant.noise_stream + 1 + number * GESTURES + gesture
+            calibrating = config.model_copy(update={
+                "mass_kg": mass, "tare": False, "calibrate": False,
+                "gesture": config.gesture.model_copy(update={"enabled": True}),
+                "plant": config.plant.model_copy(update={"noise_stream": stream}),
+            })
+            label = (f"calibration pass ({'empty gripper' if mass == 0 else f'holding {mass:g} kg'}), "
+                     f"gesture {gesture + 1}/{GESTURES}")
+            windows = _run(calibrating, tare=None, record_tare=False, calibration=None, progress=progress,
+                           label=label).gesture_equations
+            if not windows:
+                raise WeighingError(
+                    "the calibration gesture gave no plateau windows to fit" if config.duration_s is None
+                    else f"the calibration gesture did not end within --duration {config.duration_s:g} s")
+            equations += windows
         passes.append((equations, mass))
     friction = config.estimator.friction
     servos = friction.servos or profile.servos or []
