@@ -12,8 +12,8 @@ and 0.5 kg at the grasp point, ``--duration`` s (default 12: the arm is at rest 
 * ``weighing``: ``rest`` (no gesture: the method's estimate within the bounds), ``gesture`` (the weighing
   gesture once at rest, datasheet torque constants: ``simulate --gesture``), ``calibrated`` (the gesture,
   weighed with a calibration taken on that seed's servos with 0.25 kg: ``simulate --calibrate``, once per
-  seed, then reused). Gesture runs last as long as simulate makes them (until 4 s after the gesture's end,
-  ≈20.7 s). The method does not matter to a weighed mass, so the gesture rows run ``lsq`` only.
+  seed, then reused). Gesture runs last as long as simulate makes them (until 4 s after the gesture's end;
+  the gesture ends at ≈20.7 s). The method does not matter to a weighed mass, so the gesture rows run ``lsq`` only.
 
 Columns, over the runs of a row (masses x seeds):
 

@@ -132,8 +132,9 @@ def on_a_port_of_its_own(config: DeploymentConfig) -> DeploymentConfig:
 
 
 def calibration_beside(record: Path) -> Path:
-    """Where a recorded demo keeps the calibration it takes: ``run.mcap`` -> ``run.calibration.json`` (its
-    estimates name it; pydantic's ValidationError when that name is too long for the wire)."""
+    """Where a recorded demo keeps the calibration it takes: ``run.mcap`` -> ``run.calibration.json`` (its estimates
+    name it, so :func:`run_demo` validates it as the estimator's calibration file: too long a name for the wire is
+    pydantic's ValidationError there)."""
     return record.with_suffix(".calibration.json")
 
 

@@ -52,7 +52,7 @@ class PlantConfig(BaseModel):
     noise_stream: int = Field(
         default=0, ge=0, le=1000, description="Which of the seed's independent streams the sensor noise (encoder, "
         "Present Current) draws: 0, the seed's own; the servos stay the seed's whatever the stream. A real arm's "
-        "noise is new at every gesture, so simulate's calibration passes take the next two.",
+        "noise is new at every gesture, so each of simulate's calibration gestures takes one of the next streams.",
     )
     actuators: ActuatorConfig = Field(
         default_factory=ActuatorConfig, description="Servo models per joint; default: ideal torque sources."
