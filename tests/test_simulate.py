@@ -154,6 +154,13 @@ def test_summary_definitions_on_a_built_trace():
     assert s["error_pct"] == pytest.approx(0.4)
 
 
+def test_an_encoder_without_noise_is_simulated():
+    """With no encoder noise, Justina at home gives the payload fit a matrix that data and prior leave singular
+    (a point mass there moves no joint): the run still weighs (it raised LinAlgError)."""
+    summary = run(SimulationConfig(noise_counts=0, duration_s=8)).summary
+    assert summary["report_state"] == "settled" and abs(summary["error_pct"]) < 1.0
+
+
 def test_momentum_observer_baseline_runs_end_to_end():
     s = _summary({"estimator": {"method": "momentum"}, "duration_s": 10.0})
     assert s["method"] == "momentum"

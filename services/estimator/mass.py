@@ -344,7 +344,14 @@ class RecursivePayloadLeastSquares:
         # The prior is worth ``prior_weight`` blocks of data, whatever the amount of data: it decides
         # the unobservable direction and fades from the observable ones as data accumulates.
         per_block = np.trace(A) / 4.0 / samples * self._sums.block_samples
-        return np.linalg.solve(A + self.prior_weight * per_block * self.prior.T @ self.prior, b)
+        normal = A + self.prior_weight * per_block * self.prior.T @ self.prior
+        try:
+            return np.linalg.solve(normal, b)
+        except np.linalg.LinAlgError:
+            # Data and prior can leave a direction free together: Justina at home, where a point mass moves no
+            # joint, with the grasp offset along x alone; an encoder without noise gives exactly that matrix. Any
+            # fit is then as good as the data: take the minimum-norm one.
+            return np.linalg.lstsq(normal, b, rcond=None)[0]
 
     @property
     def theta(self) -> np.ndarray:
