@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -14,7 +15,7 @@ from armscale.gateway.sim.actuators import ActuatorConfig
 from armscale.gateway.sim.plant import PlantConfig, SimulatedArm, profile_plant_config
 from armscale.services.controller.tracking import TrackingController
 from armscale.services.estimator.calibration import CalibrationData
-from armscale.services.estimator.weighing import GestureRecording, PlateauWeigher, ServoCorrection
+from armscale.services.estimator.weighing import GestureRecording, PlateauWeigher, ServoCorrection, fit_calibration
 from armscale.shared.gesture import GestureConfig, WeighingGesture, gesture_joints
 from armscale.shared.profiles import load_profile, load_robot, tracking_bandwidth
 from armscale.shared.servos import load_servo
@@ -112,6 +113,31 @@ def test_windows_from_where_the_gateway_held_the_arm_to_their_plateaus_end_are_l
     in_first = sorted(e.index for e in every if e.plateau == 0)
     assert sorted(index for _, index in dropped) == [i for i in in_first if edges[i + 1] >= middle]
     assert any(e.plateau == 0 for e in kept) and len(kept) == len(every) - len(dropped)
+
+
+def test_the_calibration_trusts_each_window_as_its_noise_says() -> None:
+    """The calibration fit is weighted by the windows' noise covariance: a plateau whose end momenta are far noisier
+    barely counts, while the same disturbance on a plateau of ordinary noise moves k. (Unweighted, the fit read the
+    wrist's k low: the controller's torque answers the same encoder noise that the windows' ends carry.)"""
+    params = [load_servo(name).friction("m6") for name in PROFILE.servos]
+    weigher = PlateauWeigher(ROBOT, GRASP, "m6", params, 1 / 250)
+    passes = []
+    for mass in (0.0, 0.25):
+        recording, gesture, gain = _gesture_on_the_plant(mass, seed=2)
+        passes.append((weigher.equations(recording, gesture, window_s=0.25), mass))
+    clean = fit_calibration(weigher, passes, [5]).gain[5]
+    assert clean == pytest.approx(gain[5], rel=0.01)
+    loaded, mass = passes[1]
+
+    def disturbed(noise_times: float) -> float:
+        """k when the loaded pass's first plateau carries 0.05 N·m more residual, its end momenta's variance
+        ``noise_times`` as large."""
+        shifted = [dataclasses.replace(e, rest0=e.rest0 + 0.05 * e.duration_s, start_var=e.start_var * noise_times,
+                                       end_var=e.end_var * noise_times) if e.plateau == 0 else e for e in loaded]
+        return float(fit_calibration(weigher, [passes[0], (shifted, mass)], [5]).gain[5])
+
+    assert abs(disturbed(1.0) / clean - 1) > 0.01
+    assert abs(disturbed(1e4) / clean - 1) < 0.1 * abs(disturbed(1.0) / clean - 1)
 
 
 @pytest.fixture(scope="module")

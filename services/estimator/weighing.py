@@ -34,10 +34,11 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import block_diag
+from scipy.linalg import block_diag, cholesky, solve_triangular
 from scipy.optimize import least_squares, minimize_scalar
 from scipy.signal import savgol_coeffs, savgol_filter
 
@@ -332,8 +333,20 @@ def fit_calibration(weigher: PlateauWeigher, passes: list[tuple[list[WindowEquat
     """Each gesture joint's torque-constant ratio k_j and budget scale λ_j from passes of known mass.
 
     ``passes``: (window equations, the mass held, kg), e.g. the empty gripper and a reference mass. The
-    joints are independent (r_j holds only u_j), so each gets its own 2-parameter least squares, with its
-    covariance s²(JᵀJ)⁻¹. Joints not swept keep k = λ = 1 with σ 0 (they are not weighed on).
+    joints are independent (r_j holds only u_j), so each gets its own 2-parameter least squares, weighted by
+    the residuals' noise covariance C (generalized least squares: the residuals whitened by C's Cholesky
+    factor), with covariance (JᵀC⁻¹J)⁻¹ times the Birge ratio². Joints not swept keep k = λ = 1 with σ 0.
+
+    Why weighted: unweighted, the fit read k low. The gesture controller's torque answers the encoder noise that
+    the windows' end momenta also carry, so the drive Σu that k multiplies is correlated with each window's own
+    noise (with the plant's true positions in the equations the wrist's k read −0.53% low instead of −0.93%,
+    seeds 0-5: that is part of it, not all). C weights each plateau by its whole length (consecutive windows share
+    ends, whose noise then cancels). Measured on Justina with m6 servos, seeds 0-11, two gestures a pass, each
+    calibration taken twice on fresh noise: the wrist's k −1.12% and −0.67% mean unweighted, −0.29% and +0.24%
+    weighted (σ 0.43-0.48% over seeds); the elbow's −0.31% and −0.30%, −0.14% and −0.01%; the calibrated weighing
+    of 0.1 kg −0.88% and −0.72% mean (1.20% and 1.28% RMS) unweighted, −0.33% and −0.04% (1.02%, 0.86%)
+    weighted, against 0.88% RMS with the plant's true constants. The σ of k is still small: over those seeds
+    |k − true|/σ has an RMS of 1.8 (wrist) and 1.3-1.6 (elbow), Birge ratio included.
     """
     n = weigher.n
     gain, scale, gain_std, scale_std, correlation = np.ones(n), np.ones(n), np.zeros(n), np.zeros(n), np.zeros(n)
@@ -344,23 +357,29 @@ def fit_calibration(weigher: PlateauWeigher, passes: list[tuple[list[WindowEquat
         masses = {mass for _, mass in rows}
         if len(masses) < 2:
             raise ValueError(f"calibrating joint {j} needs gestures at two masses or more, got {sorted(masses)}")
+        noise = block_diag(*[noise_covariance(mine) for mine in by_pass if mine])
+        lower = cholesky(noise, lower=True)
 
-        def residuals(x: np.ndarray, rows: list[tuple[WindowEquation, float]] = rows, j: int = j) -> np.ndarray:
+        def raw(x: np.ndarray, rows: list[tuple[WindowEquation, float]] = rows, j: int = j) -> np.ndarray:
             k, lam = np.ones(n), np.ones(n)
             k[j], lam[j] = x
             return np.array([e.residual(mass, k, lam, weigher.budget) for e, mass in rows])
 
-        fit = least_squares(residuals, x0=np.ones(2), bounds=([GAIN_RANGE[0], SCALE_RANGE[0]],
-                                                              [GAIN_RANGE[1], SCALE_RANGE[1]]))
+        def whitened(x: np.ndarray, raw: Callable[[np.ndarray], np.ndarray] = raw,
+                     lower: np.ndarray = lower) -> np.ndarray:
+            return solve_triangular(lower, raw(x), lower=True)
+
+        fit = least_squares(whitened, x0=np.ones(2), bounds=([GAIN_RANGE[0], SCALE_RANGE[0]],
+                                                             [GAIN_RANGE[1], SCALE_RANGE[1]]))
         gain[j], scale[j] = fit.x
-        # Cov(θ) = (JᵀJ)⁻¹JᵀCJ(JᵀJ)⁻¹ for the residuals' noise covariance C (ordinary least squares on correlated
-        # windows), times the Birge ratio² where the residuals exceed that noise.
-        noise = block_diag(*[noise_covariance(mine) for mine in by_pass if mine])
-        inverse = np.linalg.pinv(fit.jac.T @ fit.jac)
-        covariance = inverse @ fit.jac.T @ noise @ fit.jac @ inverse * birge_ratio(fit.fun, noise, free=2) ** 2
+        # Whitened, the residuals' noise is unit: Cov(θ) = (JᵀJ)⁻¹, times the Birge ratio² where they exceed it.
+        dof = max(fit.fun.size - 2, 1)
+        birge_squared = max(1.0, float(fit.fun @ fit.fun) / dof)
+        covariance = np.linalg.pinv(fit.jac.T @ fit.jac) * birge_squared
         gain_std[j], scale_std[j] = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         if gain_std[j] > 0 and scale_std[j] > 0:
             correlation[j] = float(np.clip(covariance[0, 1] / (gain_std[j] * scale_std[j]), -1.0, 1.0))
-        squares += float(np.sum(fit.fun**2))
-        count += fit.fun.size
+        residuals = raw(fit.x)
+        squares += float(np.sum(residuals**2))
+        count += residuals.size
     return ServoCorrection(gain, gain_std, scale, scale_std, correlation, math.sqrt(squares / max(count, 1)), count)
