@@ -26,6 +26,8 @@ Columns, over the runs of a row (masses x seeds):
 * ``high kg``: mean upper bound of the uncertain reports.
 * ``after gesture s``: worst time from the gesture's end until the estimate stays within ±2% (``-``: some run
   never got there).
+* ``settled after s``: worst time from the gesture's end until the report says ``settled`` for good (#11 asks for
+  3 s at most; ``-``: some run's report is not settled at its end).
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ COLUMNS = [
     Column("bounds_hold", "bounds hold"),
     Column("high_kg", "high kg", ".2f"),
     Column("after_gesture_s", "after gesture s", ".2f"),
+    Column("settled_after_s", "settled after s", ".2f"),
 ]
 
 
@@ -90,6 +93,7 @@ def run_one(job: tuple[str, str, str, str, float, int, float, Path | None, str |
         covered = abs(summary["estimated_mass_kg"] - mass) <= 2.0 * std
     return {"report": report, "error_pct": error, "covered": covered, "low_kg": summary.get("low_kg"),
             "high_kg": summary.get("high_kg"), "mass": mass, "after_gesture_s": summary.get("settle_after_gesture_s"),
+            "settled_after_s": summary.get("report_settled_after_gesture_s"),
             "gesture": "gesture_end_s" in summary}
 
 
@@ -101,6 +105,7 @@ def aggregate(servos: str, bounds: str, weighing: str, method: str, runs: list[d
     held = [r["low_kg"] is not None and r["low_kg"] <= r["mass"] <= (r["high_kg"] or float("inf")) for r in uncertain]
     highs = [r["high_kg"] for r in uncertain if r["high_kg"] is not None]
     after = [r["after_gesture_s"] for r in runs if r["gesture"]]
+    settled_after = [r["settled_after_s"] for r in runs if r["gesture"]]
     return {
         "servos": servos, "bounds": bounds, "weighing": weighing, "method": method,
         "settled": f"{len(settled)}/{len(runs)}", "uncertain": f"{len(uncertain)}/{len(runs)}",
@@ -110,6 +115,7 @@ def aggregate(servos: str, bounds: str, weighing: str, method: str, runs: list[d
         "bounds_hold": f"{sum(held)}/{len(held)}" if held else None,
         "high_kg": sum(highs) / len(highs) if highs else None,
         "after_gesture_s": max(after) if after and None not in after else None,
+        "settled_after_s": max(settled_after) if settled_after and None not in settled_after else None,
     }
 
 

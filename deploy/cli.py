@@ -668,7 +668,8 @@ def _human_summary(summary: dict[str, object]) -> str:
         lines.append(f"  gesture         joints {summary['gesture_joints']}, {fmt(summary['gesture_start_s'], ' s', 2)}"
                      f" to {fmt(summary['gesture_end_s'], ' s', 2)}: weighed {fmt(summary['weighed_kg'], ' kg', 4)}"
                      f" ± {fmt(summary['weighed_std_kg'], ' kg', 4)}, within ±2% "
-                     f"{fmt(summary['settle_after_gesture_s'], ' s after its end', 2)}")
+                     f"{fmt(summary['settle_after_gesture_s'], ' s after its end', 2)}, settled "
+                     f"{fmt(summary['report_settled_after_gesture_s'], ' s after it', 2)}")
     if summary.get("catalog_match") is not None:
         probability = fmt(summary.get("catalog_probability"), "", 2)
         lines.append(f"  catalog match   {summary['catalog_match']} (p = {probability})")

@@ -297,6 +297,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
     per_second = round(1.0 / plant.dt)
     gesture: WeighingGesture | None = None
     gesture_controller: TrackingController | None = None
+    settled_since: float | None = None
     gesture_start_s = trajectory.t0 + trajectory.duration + config.gesture.settle_s
     steps = round(_duration(config, gesture_start_s, nominal, grasp, goal) / plant.dt)
     for step in range(steps):
@@ -339,6 +340,9 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
         trace.payload_changes.append(tick.payload_changes)
         reporter.update(tick.mass_estimate(sample.seq, config.estimator.method, tare_name, calibration_name),
                         wall_time=sample.stamp_s)
+        if gesture is not None and sample.stamp_s >= gesture.end_s:  # since when the report says settled, for good
+            settled = reporter.report(sample.stamp_s).state == "settled"
+            settled_since = (sample.stamp_s if settled_since is None else settled_since) if settled else None
         events += [{"time_s": round(e.stamp, 3), "kind": e.kind, "mass_before_kg": round(e.mass_before_kg, 5),
                     "mass_after_kg": round(e.mass_after_kg, 5)} for e in reporter.take_events()]
     report = reporter.report(trace.t[-1] if trace.t else 0.0)
@@ -380,7 +384,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
                        low_kg=round5(bounds["low_kg"]), high_kg=round5(bounds["high_kg"]),
                        covers_truth=covers(report, final_mass, bounds))
     if gesture is not None:
-        summary.update(gesture_summary(trace, gesture, estimator, final_mass))
+        summary.update(gesture_summary(trace, gesture, estimator, final_mass, settled_since))
     recorded = estimator.finish_tare(profile.name) if record_tare else None
     return SimulationResult(config, profile, trace, summary, recorded, estimator.gesture_equations, calibration)
 

@@ -48,11 +48,13 @@ class Trace:
 
 
 def gesture_summary(trace: Trace, gesture: WeighingGesture, estimator: MassEstimator,
-                     true_mass: float) -> dict[str, object]:
-    """When the gesture ran, what it weighed, and how long after its end the estimate was within ±2% for good."""
+                     true_mass: float, settled_since_s: float | None) -> dict[str, object]:
+    """When the gesture ran, what it weighed, how long after its end the estimate was within ±2% for good, and how
+    long until the report said ``settled`` for good (``settled_since_s``, None if it does not at the end)."""
     summary: dict[str, object] = {
         "gesture_start_s": round5(gesture.t0), "gesture_end_s": round5(gesture.end_s),
         "gesture_joints": sorted({p.joint for p in gesture.plateaus}), "settle_after_gesture_s": None,
+        "report_settled_after_gesture_s": None if settled_since_s is None else round5(settled_since_s - gesture.end_s),
         "weighed_kg": None if estimator.weighed is None else round5(estimator.weighed.mass_kg),
         "weighed_std_kg": None if estimator.weighed is None else round5(estimator.weighed.std_kg),
     }
