@@ -93,6 +93,23 @@ def test_the_plateaus_weigh_the_payload_when_the_servos_are_known() -> None:
         weigher.weigh(equations[:1], ServoCorrection.uncalibrated(n, 0.10, 0.25))
 
 
+def test_noise_on_a_joint_held_still_hardly_moves_the_weighing() -> None:
+    """The joints the plan holds still on a plateau take the long velocity fit (RESTING_FIT_S): extra encoder noise
+    on Justina's shoulder (±3 counts, whose velocity enters the wrist's momentum through M) moves the mass by
+    0.015 g; with the sliding joint's short fit it moved it by 0.13 g."""
+    params = [load_servo(name).friction("m6") for name in PROFILE.servos]
+    weigher = PlateauWeigher(ROBOT, GRASP, "m6", params, 1 / 250)
+    recording, gesture, gain = _gesture_on_the_plant(0.25, seed=1)
+    n = ROBOT.n
+    known = ServoCorrection(gain, np.zeros(n), np.ones(n), np.zeros(n), np.zeros(n))
+    before = weigher.weigh(weigher.equations(recording, gesture, window_s=0.25), known).mass_kg
+    rng = np.random.default_rng(7)
+    count = 2 * math.pi / PROFILE.position_counts_per_rev
+    recording.q = [q + np.eye(n)[1] * count * rng.integers(-3, 4) for q in recording.q]
+    after = weigher.weigh(weigher.equations(recording, gesture, window_s=0.25), known).mass_kg
+    assert abs(after - before) < 0.05e-3
+
+
 def test_windows_from_where_the_gateway_held_the_arm_to_their_plateaus_end_are_left_out() -> None:
     """A gateway that stalled past the motors' Bus Watchdog restarts from zero torque and holds the arm itself for a
     while (``safe_state`` not ``active``): from there to its plateau's end the sweep is not the plan's."""

@@ -25,9 +25,10 @@ derivative gain and M(q) to each window's momentum at its ends, giving the resid
 sᵀCs/(sᵀs)² for the slopes s = ∂r/∂m, times the Birge ratio² where the residuals exceed C (an effect the
 noise does not explain, such as a friction model that is off), plus what the servos' σ(k, λ) carry into m.
 
-q and q̇ are a Savitzky-Golay fit (order 2) over VELOCITY_FIT_S of encoder samples: the gesture is weighed
-once it is over, so the fit can be centred. Velocities enter only at window ends (momentum) and in B (its
-Stribeck and viscous terms): a 0.12 s fit (order 3) left 0.03 rad/s of noise, read as up to 40% of 0.1 kg.
+q and q̇ are a Savitzky-Golay fit (order 2) over VELOCITY_FIT_S of encoder samples (RESTING_FIT_S for the joints
+the plan holds still on that plateau): the gesture is weighed once it is over, so the fit can be centred.
+Velocities enter only at window ends (momentum) and in B (its Stribeck and viscous terms): a 0.12 s fit (order 3)
+left 0.03 rad/s of noise, read as up to 40% of 0.1 kg.
 """
 
 from __future__ import annotations
@@ -50,7 +51,18 @@ from armscale.shared.robot_model import RobotModel
 from armscale.shared.servos import FrictionParams
 
 VELOCITY_FIT_S = 0.25
-"""Span of the Savitzky-Golay fit that gives q and q̇, s (61 samples at 250 Hz)."""
+"""Span of the Savitzky-Golay fit that gives q and q̇ of the sliding joint, s (61 samples at 250 Hz)."""
+RESTING_FIT_S = 1.0
+"""Span of the fit that gives q̇ of the joints the plan holds still during a plateau, s (251 samples at 250 Hz).
+
+A plateau's momentum p_j = Σ_i M_ji q̇_i takes every joint's velocity, and on Justina the joints at rest carry
+most of its noise (at the grasp pose 55% of the elbow's p variance, 66% of the wrist's, through M's off-diagonal).
+Held still by the controller and their friction they barely move, so a fit four times as long cuts their velocity
+noise eightfold and still follows a slow creep. Measured on Justina with m6 servos, seeds 0-11 (simulate, two
+gestures a calibration pass), 0.1 / 0.25 / 0.5 kg: calibrated, 1.02% / 0.56% / 0.20% RMS and 2.09% / 1.04% /
+0.40% worst with every joint's q̇ from the short fit, 0.78% / 0.38% / 0.22% and 1.32% / 0.78% / 0.44% with this;
+±2σ held the truth in 33 and then 36 of 36; the fitted constants' error over their σ, RMS, 1.56 → 0.94 (elbow)
+and 1.82 → 1.56 (wrist). With the plant's true constants: 0.88% / 0.46% / 0.17% RMS → 0.80% / 0.35% / 0.19%."""
 MAX_GAP_PERIODS = 2.5
 """A window whose samples are ever further apart than this many typical periods is not weighed on."""
 MAX_MASS_KG = 5.0
@@ -161,22 +173,20 @@ class PlateauWeigher:
             raise ValueError(f"a gesture recording of {len(t)} samples is too short to weigh on")
         positions = np.array(recording.q)
         positions[:, self.continuous] = np.unwrap(positions[:, self.continuous], axis=0)
-        q = savgol_filter(positions, span, 2, axis=0)
-        # The fit runs over sample numbers and q̇ = (dq/dk)/(dt/dk): a bus whose samples come every 4.3 ms, not the
-        # nominal 4, would otherwise read every velocity 8% high (the emulated Dynamixel bus did, #11).
-        period = savgol_filter(t, span, 2, deriv=1, axis=0)
-        v = savgol_filter(positions, span, 2, deriv=1, axis=0) / period[:, None]
-        u = np.array(recording.u)
-        # The encoder's noise per joint, from what the fit leaves, and what it makes of q̇: var = σ_q²·Σc².
-        noise_q = np.std(positions - q, axis=0) * math.sqrt(span / (span - 3))
         typical = float(np.median(np.diff(t)))
-        velocity_std = noise_q * math.sqrt(float(np.sum(savgol_coeffs(span, 2, deriv=1, delta=typical) ** 2)))
+        q, sliding_v, sliding_std = self._fit(positions, t, span, typical)
+        resting = min(max(span, round(RESTING_FIT_S / self.h) // 2 * 2 + 1), (len(t) - 1) // 2 * 2 + 1)
+        _, resting_v, resting_std = self._fit(positions, t, resting, typical)
+        u = np.array(recording.u)
         # Where the gateway held the arm itself (it stalled past the motors' Bus Watchdog, and restarted from zero
         # torque under its start guard), the sweep is not the plan's steady slide from there to its plateau's end:
         # those windows are left out too (a run on the emulated bus with one such stall read 0.1 kg 7% off, outside 2σ).
         held = np.flatnonzero(~np.array(recording.following, dtype=bool))
         out = []
         for number, plateau in enumerate(gesture.plateaus):
+            # The plateau's joint slides; the plan holds every other one still (RESTING_FIT_S says why).
+            v, velocity_std = resting_v.copy(), resting_std.copy()
+            v[:, plateau.joint], velocity_std[plateau.joint] = sliding_v[:, plateau.joint], sliding_std[plateau.joint]
             count = max(1, int((plateau.end_s - plateau.start_s) // window_s))
             edges = np.linspace(plateau.start_s, plateau.end_s, count + 1)
             in_plateau = held[(t[held] >= plateau.start_s - window_s) & (t[held] <= plateau.end_s)]
@@ -190,6 +200,19 @@ class PlateauWeigher:
                     out.append(self._equation(plateau.joint, plateau.direction, index, t, q, v, u,
                                               (number, window), velocity_std))
         return out
+
+    @staticmethod
+    def _fit(positions: np.ndarray, t: np.ndarray, span: int,
+             typical: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q (N, n) rad and q̇ (N, n) rad/s from an order-2 Savitzky-Golay fit over ``span`` samples, and q̇'s σ (n,)
+        from the encoder's noise (what the fit leaves): var = σ_q²·Σc² for the fit's derivative coefficients c."""
+        q = savgol_filter(positions, span, 2, axis=0)
+        # The fit runs over sample numbers and q̇ = (dq/dk)/(dt/dk): a bus whose samples come every 4.3 ms, not the
+        # nominal 4, would otherwise read every velocity 8% high (the emulated Dynamixel bus did, #11).
+        period = savgol_filter(t, span, 2, deriv=1, axis=0)
+        v = savgol_filter(positions, span, 2, deriv=1, axis=0) / period[:, None]
+        noise_q = np.std(positions - q, axis=0) * math.sqrt(span / (span - 3))
+        return q, v, noise_q * math.sqrt(float(np.sum(savgol_coeffs(span, 2, deriv=1, delta=typical) ** 2)))
 
     def _equation(self, j: int, direction: int, index: np.ndarray, t: np.ndarray, q: np.ndarray, v: np.ndarray,
                   u: np.ndarray, where: tuple[int, int], velocity_std: np.ndarray) -> WindowEquation:
