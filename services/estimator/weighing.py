@@ -368,8 +368,9 @@ def fit_calibration(weigher: PlateauWeigher, passes: list[tuple[list[WindowEquat
     calibration taken twice on fresh noise: the wrist's k −1.12% and −0.67% mean unweighted, −0.29% and +0.24%
     weighted (σ 0.43-0.48% over seeds); the elbow's −0.31% and −0.30%, −0.14% and −0.01%; the calibrated weighing
     of 0.1 kg −0.88% and −0.72% mean (1.20% and 1.28% RMS) unweighted, −0.33% and −0.04% (1.02%, 0.86%)
-    weighted, against 0.88% RMS with the plant's true constants. The σ of k is still small: over those seeds
-    |k − true|/σ has an RMS of 1.8 (wrist) and 1.3-1.6 (elbow), Birge ratio included.
+    weighted, against 0.88% RMS with the plant's true constants. The σ of k was still small: over those seeds
+    |k − true|/σ had an RMS of 1.8 (wrist) and 1.3-1.6 (elbow), Birge ratio included; with RESTING_FIT_S since,
+    1.56 and 0.94 (one noise set).
     """
     n = weigher.n
     gain, scale, gain_std, scale_std, correlation = np.ones(n), np.ones(n), np.zeros(n), np.zeros(n), np.zeros(n)
