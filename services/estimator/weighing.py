@@ -56,7 +56,8 @@ RESTING_FIT_S = 1.0
 """Span of the fit that gives q̇ of the joints the plan holds still during a plateau, s (251 samples at 250 Hz).
 
 A plateau's momentum p_j = Σ_i M_ji q̇_i takes every joint's velocity, and on Justina the joints at rest carry
-most of its noise (at the grasp pose 55% of the elbow's p variance, 66% of the wrist's, through M's off-diagonal).
+most of its noise (at the grasp pose, for equal velocity noise on every joint, 55% of the elbow's p variance and
+66% of the wrist's, through M's off-diagonal).
 Held still by the controller and their friction they barely move, so a fit four times as long cuts their velocity
 noise eightfold and still follows a slow creep. Measured on Justina with m6 servos, seeds 0-11 (simulate, two
 gestures a calibration pass), 0.1 / 0.25 / 0.5 kg: calibrated, 1.02% / 0.56% / 0.20% RMS and 2.09% / 1.04% /
@@ -397,13 +398,11 @@ def fit_calibration(weigher: PlateauWeigher, passes: list[tuple[list[WindowEquat
                                                              [GAIN_RANGE[1], SCALE_RANGE[1]]))
         gain[j], scale[j] = fit.x
         # Whitened, the residuals' noise is unit: Cov(θ) = (JᵀJ)⁻¹, times the Birge ratio² where they exceed it.
-        dof = max(fit.fun.size - 2, 1)
-        birge_squared = max(1.0, float(fit.fun @ fit.fun) / dof)
-        covariance = np.linalg.pinv(fit.jac.T @ fit.jac) * birge_squared
+        residuals = raw(fit.x)
+        covariance = np.linalg.pinv(fit.jac.T @ fit.jac) * birge_ratio(residuals, noise, free=2) ** 2
         gain_std[j], scale_std[j] = np.sqrt(np.maximum(np.diag(covariance), 0.0))
         if gain_std[j] > 0 and scale_std[j] > 0:
             correlation[j] = float(np.clip(covariance[0, 1] / (gain_std[j] * scale_std[j]), -1.0, 1.0))
-        residuals = raw(fit.x)
         squares += float(np.sum(residuals**2))
         count += residuals.size
     return ServoCorrection(gain, gain_std, scale, scale_std, correlation, math.sqrt(squares / max(count, 1)), count)
