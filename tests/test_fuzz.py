@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
-import os
 import platform
 import random
 import re
@@ -34,6 +33,7 @@ from fuzz_corpus import (
 )
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from needs import require
 from stack_helpers import GRASP_POSE, free_port, plain_session, stack_config
 
 import armscale.gateway
@@ -268,10 +268,11 @@ def _fuzz_target_module():
 
 
 def test_atheris_decoder_target_finds_nothing(tmp_path):
-    if importlib.util.find_spec("atheris") is None:
-        if os.environ.get("CI") and platform.machine() == "x86_64":
-            pytest.fail("atheris is in the test extra on x86_64 but is not installed")
-        pytest.skip("atheris is not installed (pip install -e '.[fuzz]')")
+    installed = importlib.util.find_spec("atheris") is not None
+    # The test extra installs atheris only where it has wheels (pyproject.toml); elsewhere a plain skip.
+    if not installed and (platform.machine() != "x86_64" or sys.version_info >= (3, 14)):
+        pytest.skip("atheris is not installed and has no wheel here (pip install -e '.[fuzz]')")
+    require(installed, "atheris, which the test extra installs on x86_64")
     # Seeds to mutate from: a valid message of every schema, behind the two bytes that pick it.
     target = _fuzz_target_module()
     seeds = tmp_path / "corpus"

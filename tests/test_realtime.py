@@ -8,7 +8,7 @@ import subprocess
 import sys
 import textwrap
 
-import pytest
+from needs import require
 
 PROBE = textwrap.dedent("""
     import json, logging, os, sys, threading
@@ -47,6 +47,9 @@ def _probe(config: str, who: str = "root", priority_of_parent: int | None = None
     return json.loads(done.stdout)
 
 
+REALTIME = "real-time priority (SCHED_FIFO, CAP_SYS_NICE)"
+
+
 def _permitted() -> bool:
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
@@ -56,8 +59,8 @@ def _permitted() -> bool:
     return True
 
 
-@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
 def test_priority_and_affinity_reach_the_threads_started_afterwards():
+    require(_permitted(), REALTIME)
     cpu = max(os.sched_getaffinity(0))
     seen = _probe(json.dumps({"priority": 10, "cpus": [cpu]}))
     assert seen["missing"] == [] and seen["policy"] == os.SCHED_FIFO and seen["thread_policy"] == os.SCHED_FIFO
@@ -65,8 +68,8 @@ def test_priority_and_affinity_reach_the_threads_started_afterwards():
     assert [level for level, _ in seen["records"]] == ["INFO"]  # "scheduling: ..." and no warning
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="dropping privileges needs root")
 def test_where_not_permitted_it_runs_on_with_one_warning():
+    require(os.geteuid() == 0, "root, to drop privileges to nobody")
     seen = _probe(json.dumps({"priority": 10, "cpus": [4096]}), who="unprivileged")
     assert seen["policy"] == os.SCHED_OTHER
     assert len(seen["missing"]) == 2 and "real-time priority 10" in seen["missing"][1]
@@ -74,16 +77,16 @@ def test_where_not_permitted_it_runs_on_with_one_warning():
     assert len(warnings) == 1 and "CPU affinity [4096]" in warnings[0] and "real-time priority 10" in warnings[0]
 
 
-@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
 def test_a_process_that_asks_for_none_drops_an_inherited_priority():
+    require(_permitted(), REALTIME)
     seen = _probe("none", priority_of_parent=5)
     assert seen["policy"] == os.SCHED_OTHER and seen["thread_policy"] == os.SCHED_OTHER
     assert any("inherited" in message for _, message in seen["records"])
 
 
-@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
 def test_a_real_time_supervisor_starts_its_services_on_the_normal_scheduler():
     """A child starting at the supervisor's priority would spend its seconds of imports ahead of the loop."""
+    require(_permitted(), REALTIME)
     from armscale.shared.realtime import children_on_normal
 
     probe = "import os; print(os.sched_getscheduler(0))"
@@ -118,8 +121,8 @@ def _in_a_thread(body) -> dict:
     return seen
 
 
-@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
 def test_yielding_priority_steps_one_below_and_back_for_its_own_thread_only():
+    require(_permitted(), REALTIME)
     from armscale.shared.realtime import YieldingPriority
 
     def loop_thread(seen: dict) -> None:
@@ -137,8 +140,8 @@ def test_yielding_priority_steps_one_below_and_back_for_its_own_thread_only():
     assert seen == {"active": True, "lowered": 39, "process": os.sched_getparam(0).sched_priority, "restored": 40}
 
 
-@pytest.mark.skipif(not _permitted(), reason="this machine permits no real-time priority (CAP_SYS_NICE)")
 def test_yielding_priority_leaves_a_normal_or_lowest_priority_thread_as_it_is():
+    require(_permitted(), REALTIME)
     from armscale.shared.realtime import YieldingPriority
 
     def at(policy: int, priority: int):

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 
 import pytest
 import two_hosts as th
+from needs import require
 
 from armscale.shared.profiles import load_profile
 
@@ -23,7 +24,12 @@ HOLD_RAD = 0.01  # how far the held arm may move while nobody commands it
 SAME_MASS = 0.02
 
 _why_not = th.unavailable()
-pytestmark = pytest.mark.skipif(_why_not is not None, reason=f"no network namespaces: {_why_not}")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _namespaces() -> None:
+    """Before the module's other fixtures: without namespaces there are no two hosts to make."""
+    require(_why_not is None, f"network namespaces (root and iproute2): {_why_not}")
 
 
 @pytest.fixture(scope="module")

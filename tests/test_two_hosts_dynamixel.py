@@ -12,6 +12,7 @@ from collections.abc import Iterator
 
 import pytest
 import two_hosts as th
+from needs import require
 
 from armscale.shared.profiles import load_profile
 
@@ -26,7 +27,12 @@ EMULATED_BUS_MASS = 0.05
 (README: up to +2% on a quiet one). The cut is what is tested here, against the mass weighed before it."""
 
 _why_not = th.unavailable()
-pytestmark = pytest.mark.skipif(_why_not is not None, reason=f"no network namespaces: {_why_not}")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _namespaces() -> None:
+    """Before the module's other fixtures: without namespaces there are no two hosts to make."""
+    require(_why_not is None, f"network namespaces (root and iproute2): {_why_not}")
 
 
 def _same(mass: float, reference: float) -> bool:

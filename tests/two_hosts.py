@@ -3,8 +3,8 @@
 ``arm`` (10.77.<net>.1) runs the gateway, ``main`` (10.77.<net>.2) the router and the other services, each
 with its own ``armscale up``, as ``deploy/two_machines/`` describes. An observer process in ``main``
 (tests/two_hosts_observer.py) prints what a subsystem there sees as JSON lines. Needs root and iproute2;
-:func:`unavailable` says why not, for a clear skip. The scenarios at the end measure; tests/test_two_hosts.py
-holds them to bounds and bench/partition.py prints them.
+:func:`unavailable` says why not, for a clear skip (under CI=1 a failure: tests/needs.py). The scenarios at
+the end measure; tests/test_two_hosts.py holds them to bounds and bench/partition.py prints them.
 """
 
 from __future__ import annotations
