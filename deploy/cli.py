@@ -92,6 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
                             "±10%% and Present Current's resolution and noise")
     servo.add_argument("--friction-scale", type=float, default=1.0, metavar="S",
                        help="every friction term of the servos times S (default 1; needs --actuators m1..m6)")
+    _add_mismatch_options(servo)
     servo.add_argument("--friction-bounds", choices=["none", *FRICTION_MODELS], metavar="MODEL",
                        help="the friction model the estimator bounds the mass with (default: --actuators' model, "
                             "none for ideal); 'none' shows an estimator that ignores the friction")
@@ -240,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "as with simulate")
     emulate.add_argument("--friction-scale", type=float, default=1.0, metavar="S",
                          help="every friction term of the servos times S (default 1; needs --actuators m1..m6)")
+    _add_mismatch_options(emulate)
     emulate.add_argument("--faults", default="", metavar="SPEC",
                          help="fault injection, comma-separated NAME[:VALUE][@ID[+ID...]]: crc[:P], truncated[:P], "
                          "wrong_id[:P] (probability, default 1), late[:T] (5ms, 0.2s; default 100ms), silence, "
@@ -272,6 +274,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
 
 
+def _add_mismatch_options(group: argparse._ActionsContainer) -> None:
+    """A plant that is not the estimator's (#25): servos and links off what the estimator assumes, seeded."""
+    group.add_argument("--friction-scale-range", type=float, nargs=2, metavar=("LO", "HI"),
+                       help="each joint's friction times its own factor drawn in [LO, HI] (seeded; needs --actuators "
+                            "m1..m6)")
+    group.add_argument("--friction-param-spread", type=float, default=0.0, metavar="FRAC",
+                       help="each BAM parameter of each joint times 1 + U(-FRAC, FRAC) (seeded; default 0; needs "
+                            "--actuators m1..m6)")
+    group.add_argument("--torque-constant-spread", type=float, metavar="FRAC",
+                       help="true torque constants drawn in 1 ± FRAC of the datasheet's (seeded; default 0.1; needs "
+                            "--actuators m1..m6)")
+    group.add_argument("--link-mass-spread", type=float, default=0.0, metavar="FRAC",
+                       help="each link's true mass and rotational inertia times 1 + U(-FRAC, FRAC) (seeded; "
+                            "default 0); the estimator keeps the URDF's")
+
+
+def _mismatch(args: argparse.Namespace) -> dict[str, object]:
+    """The actuators' mismatch options as ActuatorConfig fields; UsageError where ideal actuators have no servos."""
+    servo_options = {"--friction-scale-range": args.friction_scale_range is not None,
+                     "--friction-param-spread": args.friction_param_spread != 0.0,
+                     "--torque-constant-spread": args.torque_constant_spread is not None}
+    given = [name for name, on in servo_options.items() if on]
+    if args.actuators == "ideal" and given:
+        raise UsageError(f"{given[0]} needs --actuators m1..m6 (ideal actuators have no servos to differ)")
+    actuators: dict[str, object] = {"friction_param_spread": args.friction_param_spread}
+    if args.friction_scale_range is not None:
+        actuators["friction_scale_range"] = tuple(args.friction_scale_range)
+    if args.torque_constant_spread is not None:
+        actuators["torque_constant_spread"] = args.torque_constant_spread
+    return actuators
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from armscale.deploy.simulate import SimulationConfig, WeighingError, prepare, run
 
@@ -281,6 +315,7 @@ def _simulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--plot must name a .png file, got {args.plot}")
     if args.actuators == "ideal" and args.friction_scale != 1.0:
         raise UsageError("--friction-scale needs --actuators m1..m6 (ideal actuators have no servo friction)")
+    mismatch = _mismatch(args)
     try:
         config = SimulationConfig(
             robot=args.robot,
@@ -301,7 +336,8 @@ def _simulate(args: argparse.Namespace) -> int:
             payload_changes=_payload_changes(args),
             estimator={"method": args.method, "friction": {"model": _friction_bounds(args)}},
             believed_mass_kg=args.believed_mass,
-            plant={"actuators": {"set": args.actuators, "friction_scale": args.friction_scale}},
+            plant={"actuators": {"set": args.actuators, "friction_scale": args.friction_scale, **mismatch},
+                   "link_mass_spread": args.link_mass_spread},
             gesture=_gesture(args),
             calibrate=args.calibrate,
             reference_kg=args.reference_kg,
@@ -351,7 +387,7 @@ def _friction_bounds(args: argparse.Namespace) -> str:
 
 def _up(args: argparse.Namespace) -> int:
     from armscale.deploy.config import ConfigError
-    from armscale.deploy.process import load_deployment
+    from armscale.deploy.deployment import load_deployment
     from armscale.deploy.supervisor import Supervisor
     from armscale.shared.service import configure_logging
     from armscale.shared.zenoh_session import ZenohUnavailableError
@@ -359,7 +395,7 @@ def _up(args: argparse.Namespace) -> int:
     try:
         # The whole deployment, robot and motors included, is checked here: a bad one would otherwise
         # start the router and every service only for each of them to exit with the same error.
-        config, _, _ = load_deployment(args.config)
+        config = load_deployment(args.config).config
     except ConfigError as e:
         raise UsageError(str(e)) from e
     if args.connect is not None:
@@ -497,10 +533,12 @@ def _emulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--faults: {e}") from e
     if args.actuators == "ideal" and args.friction_scale != 1.0:
         raise UsageError("--friction-scale needs --actuators m1..m6 (ideal actuators have no servo friction)")
+    mismatch = _mismatch(args)
     try:
-        actuators = ActuatorConfig(set=args.actuators, friction_scale=args.friction_scale)
+        actuators = ActuatorConfig(set=args.actuators, friction_scale=args.friction_scale, **mismatch)
         emulator = DynamixelEmulator(args.robot, mass_kg=args.mass, return_delay_us=args.return_delay_us,
                                      faults=faults, baud=args.baud, seed=args.seed, actuators=actuators,
+                                     link_mass_spread=args.link_mass_spread,
                                      held_until_torque=args.held, wire_time=args.wire_time,
                                      models=None if args.model is None
                                      else [args.model] * len(load_profile(args.robot).grasp_pose))

@@ -84,7 +84,8 @@ class DeploymentConfig(BaseModel):
     controller: ControllerServiceConfig = Field(default_factory=ControllerServiceConfig, description="Controller.")
     gesture: GestureConfig = Field(
         default_factory=GestureConfig, description="The weighing gesture the controller makes (on request, or by "
-        "itself once the arm rests at a goal with enabled) and the estimator weighs on; needs [estimator.friction].",
+        "itself once the arm rests at a goal with enabled) and the estimator weighs on; needs a friction model "
+        "([estimator.friction], or the servos its auto finds).",
     )
     reporter: ReporterConfig = Field(default_factory=ReporterConfig, description="Reporter service.")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig, description="armscale up.")
@@ -97,13 +98,6 @@ class DeploymentConfig(BaseModel):
     ros2: Ros2BridgeConfig = Field(
         default_factory=Ros2BridgeConfig, description="The ROS 2 bridge; the supervisor runs it when enabled."
     )
-
-    @model_validator(mode="after")
-    def _weighing_needs_friction(self) -> DeploymentConfig:
-        if self.gesture.enabled and self.estimator.friction.model == "none":
-            raise ValueError("gesture.enabled: the weighing gesture needs [estimator.friction] model, the servos' "
-                             "friction it weighs with")
-        return self
 
     @model_validator(mode="after")
     def _service_credentials(self) -> DeploymentConfig:

@@ -22,6 +22,7 @@ import zenoh
 
 from armscale.deploy.client import SERVICES, StackClient
 from armscale.deploy.config import DeploymentConfig
+from armscale.deploy.deployment import check_deployment
 from armscale.deploy.emulated_bus import EmulatedBus
 from armscale.deploy.simulate_summary import Trace, summarize
 from armscale.deploy.supervisor import Supervisor
@@ -50,8 +51,10 @@ class DemoOptions:
     gateway: str = "sim"
     """``sim``, or ``dynamixel``: the Dynamixel gateway on an emulated bus (a pty) backed by the plant."""
     actuators: str = "ideal"
-    """The plant's servos: ``ideal``, or a BAM friction model (``m5``, ``m6``) on the profile's servos. The
-    estimator is told the same model (``[estimator.friction]``) unless the deployment names one."""
+    """The plant's servos: ``ideal``, or a BAM friction model (``m5``, ``m6``) on the profile's servos. Unless the
+    deployment names one, the estimator takes the friction the gateway reports (``[estimator.friction]`` model
+    ``auto``): the sim plant's model, or BAM's m6 for the emulated bus's MX motors; an ideal emulated bus is
+    told ``none``, as a deployment on torque sources would say."""
     max_wait_s: float = 40.0
     settled_for_s: float = 1.0
     plot: Path | None = None
@@ -155,8 +158,9 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
     keys = Keys(config.robot)
     n = len(profile.grasp_pose)
     recorder = _Recorder(n)
-    if options.actuators != "ideal" and config.estimator.friction.model == "none":
-        config.estimator.friction.model = options.actuators  # type: ignore[assignment]
+    if options.gateway == "dynamixel" and options.actuators == "ideal" and config.estimator.friction.model == "auto":
+        # The bus answers PING as MX motors, geared; this one emulates them as torque sources, and says so.
+        config.estimator.friction.model = "none"
     set_payload = None
     with ExitStack() as stack:
         if options.gateway == "dynamixel":
@@ -246,8 +250,9 @@ def _summarize_demo(config: DeploymentConfig, options: DemoOptions, recorder: _R
         seed=config.gateway.plant.seed,
         final_reason=final.estimate_reason,
     )
-    if config.estimator.friction.model != "none":
-        summary.update(friction_bounds=config.estimator.friction.model, low_kg=final.low_kg, high_kg=final.high_kg)
+    friction = check_deployment(config).friction.friction.model
+    if friction != "none":
+        summary.update(friction_bounds=friction, low_kg=final.low_kg, high_kg=final.high_kg)
     if options.plot is not None:
         from armscale.deploy.plot import plot_trace
 

@@ -16,26 +16,24 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from armscale.deploy.config import ConfigError, DeploymentConfig, load_config
+from armscale.deploy.config import ConfigError
+from armscale.deploy.deployment import Deployment, load_deployment
 from armscale.gateway.dynamixel.hardware import DynamixelArm
-from armscale.gateway.hardware import ArmHardware, HardwareError
+from armscale.gateway.hardware import ArmHardware
 from armscale.gateway.service import GatewayService
 from armscale.gateway.sim.hardware import SimArm
 from armscale.services.controller.service import ControllerService
-from armscale.services.estimator.friction_band import friction_servos
 from armscale.services.estimator.service import EstimatorService
 from armscale.services.reporter.service import ReporterService
 from armscale.shared.heartbeat import LocalBeats
 from armscale.shared.keys import Keys
-from armscale.shared.profiles import ProfileError, RobotProfile, load_profile, load_robot
 from armscale.shared.realtime import apply_realtime
-from armscale.shared.robot_model import RobotModel, RobotModelError
 from armscale.shared.service import EXIT_CONFIG, Service, ServiceContext, StopFlag, configure_logging, end_process
 from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
 
 
-def _gateway(context: ServiceContext, config: DeploymentConfig) -> Service:
-    gateway = config.gateway
+def _gateway(context: ServiceContext, deployment: Deployment) -> Service:
+    gateway = deployment.config.gateway
     hardware: ArmHardware
     if gateway.kind == "dynamixel":
         hardware = DynamixelArm(context.robot, gateway.dynamixel, period_s=1.0 / context.sample_rate_hz)
@@ -44,48 +42,24 @@ def _gateway(context: ServiceContext, config: DeploymentConfig) -> Service:
     return GatewayService(context, gateway, hardware)
 
 
-def _ros2_bridge(context: ServiceContext, config: DeploymentConfig) -> Service:
+def _ros2_bridge(context: ServiceContext, deployment: Deployment) -> Service:
     # Imported here: rosbags builds its type store on import (0.3 s), which the other services need not pay.
     from armscale.services.ros2_bridge.service import Ros2BridgeService
 
-    return Ros2BridgeService(context, config.ros2)
+    return Ros2BridgeService(context, deployment.config.ros2)
 
 
-BUILDERS: dict[str, Callable[[ServiceContext, DeploymentConfig], Service]] = {
+BUILDERS: dict[str, Callable[[ServiceContext, Deployment], Service]] = {
     "gateway": _gateway,
-    "estimator": lambda context, config: EstimatorService(context, config.estimator, config.estimator_service),
-    "controller": lambda context, config: ControllerService(context, config.controller, config.gesture,
-                                                            config.estimator.friction.model),
-    "reporter": lambda context, config: ReporterService(context, config.reporter),
+    "estimator": lambda context, d: EstimatorService(context, d.estimator, d.config.estimator_service),
+    "controller": lambda context, d: ControllerService(context, d.config.controller, d.config.gesture,
+                                                       d.friction.friction.model),
+    "reporter": lambda context, d: ReporterService(context, d.config.reporter),
     "ros2_bridge": _ros2_bridge,
 }
 """Each service with the section of the deployment it is built from."""
-
-
-def load_deployment(path: Path | None) -> tuple[DeploymentConfig, RobotProfile, RobotModel]:
-    """The deployment in ``path`` with its robot, checked as a whole and with no I/O to the arm.
-
-    Raises ConfigError naming the field at fault: ``robot`` when its profile or model cannot be
-    loaded, ``gateway.dynamixel`` when a Dynamixel gateway's motors do not fit the arm's joints.
-    """
-    config = load_config(path)
-    source = "" if path is None else f"{path}: "
-    try:
-        profile = load_profile(config.robot)
-        robot = load_robot(profile)
-    except (ProfileError, RobotModelError) as e:
-        raise ConfigError(f"{source}robot: {e}") from e
-    if config.estimator.friction.model != "none":
-        try:
-            friction_servos(config.estimator.friction, profile.servos, robot.n)
-        except ValueError as e:
-            raise ConfigError(f"{source}estimator.friction: {e}") from e
-    if config.gateway.kind == "dynamixel":
-        try:
-            DynamixelArm(robot, config.gateway.dynamixel).configure()
-        except HardwareError as e:
-            raise ConfigError(f"{source}gateway.dynamixel: {e}") from e
-    return config, profile, robot
+USES_FRICTION = ("estimator", "controller")
+"""The services that log the friction choice at start-up."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -99,10 +73,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     log = configure_logging(args.service)
     try:
-        config, profile, robot = load_deployment(args.config)
+        deployment = load_deployment(args.config)
     except ConfigError as e:
         log.error("bad configuration: %s", e)
         return EXIT_CONFIG
+    config, profile, robot = deployment.config, deployment.profile, deployment.robot
+    if args.service in USES_FRICTION:
+        log.info("friction model %s: %s", deployment.friction.friction.model, deployment.friction.reason)
     # Before any thread starts (the orphan guard, Zenoh's runtime): they inherit the scheduling.
     apply_realtime(config.realtime.get(args.service), log)
     stop = StopFlag().install()
@@ -115,7 +92,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         context = ServiceContext(session, Keys(config.robot), profile, robot, config.heartbeat,
                                  config.gateway.plant.sample_rate_hz, log, local_beats=_supervisor_pipe(),
                                  watch_router=config.zenoh.mode == "client", loop_qos=config.zenoh.loop)
-        code = BUILDERS[args.service](context, config).run(stop)
+        code = BUILDERS[args.service](context, deployment).run(stop)
     end_process(code)
 
 

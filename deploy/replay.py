@@ -23,8 +23,9 @@ import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
-from armscale.deploy.config import DeploymentConfig
+from armscale.deploy.config import ConfigError, DeploymentConfig
 from armscale.deploy.demo import smoothed_positions
+from armscale.deploy.deployment import check_deployment
 from armscale.deploy.record import (
     CALIBRATION_ATTACHMENT,
     DEPLOYMENT_ATTACHMENT,
@@ -34,7 +35,7 @@ from armscale.deploy.record import (
 )
 from armscale.deploy.simulate_summary import Trace, summarize
 from armscale.services.estimator.calibration import CalibrationData
-from armscale.services.estimator.core import EstimatorConfig, MassEstimator
+from armscale.services.estimator.core import MassEstimator
 from armscale.services.estimator.stream import SampleStream, profile_estimator
 from armscale.services.estimator.tare import TareCorrection, TareData
 from armscale.services.reporter.reporter import Reporter
@@ -151,8 +152,11 @@ def replay(recording: Recording, config: DeploymentConfig | None = None, method:
     except ProfileError as e:
         raise RecordingError(f"the recorded robot cannot be loaded: {e}") from e
     robot = load_robot(profile)
-    estimator_config = deployment.estimator if method is None else EstimatorConfig.model_validate(
-        {**deployment.estimator.model_dump(), "method": method})
+    try:
+        resolved = check_deployment(deployment).estimator  # its friction as the live estimator chose it
+    except ConfigError as e:
+        raise RecordingError(f"the deployment cannot be replayed: {e}") from e
+    estimator_config = resolved if method is None else resolved.model_copy(update={"method": method})
     estimator = profile_estimator(profile, robot, estimator_config, deployment.gateway.plant.sample_rate_hz)
     tare = recording.attachments.get(TARE_ATTACHMENT) if config is None else None
     if tare is not None:

@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from armscale.deploy.calibrate_command import GESTURES
 from armscale.deploy.simulate_summary import (
     Trace,
+    calibration_check,
     com_summary,
     covers,
     during_motion_error_pct,
@@ -130,6 +131,14 @@ class SimulationConfig(BaseModel):
     def _urdf_needs_frames(self) -> SimulationConfig:
         if self.urdf is not None and (self.base_frame is None or self.tip_frame is None):
             raise ValueError("--urdf needs --base and --tip")
+        return self
+
+    @model_validator(mode="after")
+    def _friction_of_the_plant(self) -> SimulationConfig:
+        """``auto`` is the plant's own servos here, as a sim gateway's (deploy/friction_choice.py)."""
+        if self.estimator.friction.model == "auto":
+            actuators = self.plant.actuators.set
+            self.estimator.friction.model = "none" if actuators == "ideal" else actuators
         return self
 
     @model_validator(mode="after")
@@ -377,7 +386,13 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
     if plant.servos is not None:
         # Only off the ideal plant, so that the ideal summary stays what it always was.
         summary.update(actuators=plant.servos.set, friction_scale=config.plant.actuators.friction_scale,
-                       torque_constant_gain=[round(float(g), 4) for g in plant.servos.torque_constants.gain])
+                       torque_constant_gain=[round(float(g), 4) for g in plant.servos.torque_constants.gain],
+                       plant_friction_scale=[round(float(s), 4) for s in plant.servos.friction_scale],
+                       friction_param_spread=config.plant.actuators.friction_param_spread)
+        if calibration is not None:
+            summary["calibration_check"] = _calibration_check(config, plant, plant_config, calibration, profile)
+    if config.plant.link_mass_spread:
+        summary["link_mass_factor"] = [round(float(f), 4) for f in plant.link_mass_factor]
     if estimator.band is not None:
         bounds = tick.wire_bounds()
         summary.update(friction_bounds=config.estimator.friction.model,
@@ -387,6 +402,24 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
         summary.update(gesture_summary(trace, gesture, estimator, final_mass, settled_since))
     recorded = estimator.finish_tare(profile.name) if record_tare else None
     return SimulationResult(config, profile, trace, summary, recorded, estimator.gesture_equations, calibration)
+
+
+def _calibration_check(config: SimulationConfig, plant: SimulatedArm, plant_config: PlantConfig,
+                       calibration: CalibrationData, profile: RobotProfile) -> dict[str, object]:
+    """The calibration weighed with against this run's plant (``simulate_summary.calibration_check``): what it says
+    of a calibration taken on this plant, as ``--calibrate`` takes it or a file from the same seed and plant options."""
+    assert plant.servos is not None
+    friction = config.estimator.friction
+    why = None
+    if plant.servos.set != friction.model:
+        why = f"the plant's servos follow BAM {plant.servos.set}, the estimator's budget {friction.model}"
+    elif plant_config.actuators.servos != (friction.servos or profile.servos):
+        why = "the plant's servos are not the ones the estimator's budget is for"
+    elif plant.servos.params_perturbed:
+        why = (f"the plant's BAM parameters are each moved by up to ±{plant_config.actuators.friction_param_spread:g}: "
+               "no one scale of the estimator's budget is theirs")
+    return calibration_check(calibration, plant.servos.torque_constants.gain,
+                             None if why else plant.servos.friction_scale, why)
 
 
 def _duration(config: SimulationConfig, gesture_start_s: float, robot: RobotModel, grasp: GraspPoint,

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from armscale.services.controller.trajectory import QuinticTrajectory
+from armscale.services.estimator.calibration import CalibrationData
 from armscale.services.estimator.core import MassEstimator
 from armscale.services.estimator.tick import EstimatorTick
 from armscale.shared.gesture import WeighingGesture
@@ -67,6 +68,35 @@ def gesture_summary(trace: Trace, gesture: WeighingGesture, estimator: MassEstim
         if first < t.size:
             summary["settle_after_gesture_s"] = round5(float(t[first]) - gesture.end_s)
     return summary
+
+
+def calibration_check(calibration: CalibrationData, true_gain: np.ndarray, true_scale: np.ndarray | None,
+                      no_true_scale: str | None) -> dict[str, object]:
+    """The calibration's fitted k and λ of each swept joint against the plant's true ones, z = (fit − true)/σ.
+
+    k's truth is the plant's torque constant over the datasheet's, always defined. λ's is the plant's budget over the
+    estimator's (``true_scale``) only where the plant's servos follow the estimator's BAM model with the published
+    parameters, up to a factor per joint; elsewhere (its parameters moved one by one, another BAM model) no one scale
+    is the truth, and ``no_true_scale`` says why. Either truth is the servos': a plant whose links are not the URDF's
+    leaves both defined, and the fit takes up the links' error as best it can, which the z then shows.
+    """
+
+    def z(fit: float, std: float, true: float | None) -> float | None:
+        return None if true is None or std <= 0 else round(float((fit - true) / std), 3)
+
+    joints = []
+    for j in calibration.joints:
+        k, k_std, lam, lam_std = (calibration.torque_gain[j], calibration.torque_gain_std[j],
+                                  calibration.friction_scale[j], calibration.friction_scale_std[j])
+        lam_true = None if true_scale is None else float(true_scale[j])
+        joints.append({
+            "joint": calibration.joint_names[j], "torque_gain": round(k, 5), "torque_gain_std": round(k_std, 5),
+            "torque_gain_true": round(float(true_gain[j]), 5), "torque_gain_z": z(k, k_std, float(true_gain[j])),
+            "friction_scale": round(lam, 5), "friction_scale_std": round(lam_std, 5),
+            "friction_scale_true": None if lam_true is None else round(lam_true, 5),
+            "friction_scale_z": z(lam, lam_std, lam_true),
+        })
+    return {"joints": joints, "friction_scale_true_undefined": no_true_scale}
 
 
 def covers(report: MassReport, true_mass: float, bounds: dict[str, float | None]) -> bool | None:

@@ -49,9 +49,10 @@ assert tuple(MODEL_TERMS) == FRICTION_MODELS
 
 
 class FrictionBudget:
-    """τ_f(τ_m, τ_e, q̇) (n,) N·m for n joints, each with its own parameter set of one model."""
+    """τ_f(τ_m, τ_e, q̇) (n,) N·m for n joints, each with its own parameter set of one model; every friction term
+    times ``scale``, one factor or one per joint (n,)."""
 
-    def __init__(self, model: str, params: list[FrictionParams], scale: float = 1.0) -> None:
+    def __init__(self, model: str, params: list[FrictionParams], scale: float | np.ndarray = 1.0) -> None:
         self.terms = MODEL_TERMS[model]
 
         def column(name: str) -> np.ndarray:

@@ -14,6 +14,7 @@ _INVALID_BECAUSE = {
     "friction_band": "the servos' gearbox friction hides it",
     "friction_mismatch": "no mass explains the torques (are the servos the deployment's?)",
     "uncalibrated": "the servos' torque constants are only known to the datasheet's tolerance (calibrate them)",
+    "friction_unmodelled": "no identified friction model for these servos, only a datasheet band",
     "weighing": "weighing gesture under way",
 }
 

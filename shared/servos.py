@@ -32,9 +32,12 @@ class FrictionParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    commit: str = Field(pattern=r"^[0-9a-f]{40}$", description="Rhoban/bam commit the values were read at.")
-    kt: float = Field(gt=0, le=100, description="BAM's identified motor constant, N·m/A.")
-    R: float = Field(gt=0, le=1000, description="BAM's identified winding resistance, Ω.")
+    commit: str | None = Field(
+        default=None, pattern=r"^[0-9a-f]{40}$",
+        description="Rhoban/bam commit the values were read at; none for a datasheet band (not identified).",
+    )
+    kt: float | None = Field(default=None, gt=0, le=100, description="BAM's identified motor constant, N·m/A.")
+    R: float | None = Field(default=None, gt=0, le=1000, description="BAM's identified winding resistance, Ω.")
     armature: float = Field(ge=0, le=10, description="Rotor inertia seen at the output, kg·m².")
     friction_base: float = Field(ge=0, le=10, description=f"Coulomb friction, {_NM}.")
     friction_stribeck: float = Field(default=0.0, ge=0, le=10, description=f"Extra static friction at rest, {_NM}.")
@@ -64,6 +67,31 @@ class DriveConstants(BaseModel):
     current_unit_a: float = Field(gt=0, le=1, description="Present Current resolution, A per count.")
 
 
+class DatasheetBand(BaseModel):
+    """A conservative friction budget for a servo BAM never identified, from its maker's figures.
+
+    Wider than any identified set of a like servo, so that bounds built on it hold the mass; but its
+    shape is a guess, so nothing weighed with it is published as settled (``friction_unmodelled``).
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    source: str = Field(min_length=1, description="Where the figures come from and how the band was drawn.")
+    friction_base: float = Field(gt=0, le=10, description=f"Friction at rest and in motion, {_NM}.")
+    load_share: float = Field(gt=0, lt=1, description="Friction per N·m the gearbox carries (|τ_e − τ_m|).")
+    friction_viscous: float = Field(ge=0, le=100, description="Viscous friction, N·m/(rad/s).")
+    armature: float = Field(ge=0, le=10, description="Rotor inertia seen at the output, kg·m².")
+
+    def as_params(self) -> FrictionParams:
+        """The band in every model's terms: the load share both undirected (m3, m4) and directional (m5, m6), which
+        with equal motor and external shares is the same |τ_e − τ_m|; no Stribeck or quadratic term."""
+        return FrictionParams(
+            armature=self.armature, friction_base=self.friction_base, friction_viscous=self.friction_viscous,
+            load_friction_base=self.load_share, load_friction_motor=self.load_share,
+            load_friction_external=self.load_share,
+        )
+
+
 class Servo(BaseModel):
     """One servo's shipped data."""
 
@@ -78,12 +106,25 @@ class Servo(BaseModel):
     m4: FrictionParams | None = None
     m5: FrictionParams | None = None
     m6: FrictionParams | None = None
+    band: DatasheetBand | None = Field(default=None, description="Servos BAM did not identify: a datasheet band.")
+
+    @property
+    def identified(self) -> tuple[str, ...]:
+        """The BAM models with parameters for this servo."""
+        return tuple(m for m in FRICTION_MODELS if getattr(self, m) is not None)
+
+    def budget_params(self, model: str) -> tuple[FrictionParams, bool]:
+        """The parameters a friction bound of ``model`` takes for this servo, and whether they are identified:
+        BAM's set, or, for a servo BAM has none for, the datasheet band (False). ServoError without either."""
+        if model in self.identified or self.band is None:
+            return self.friction(model), True
+        return self.band.as_params(), False
 
     def friction(self, model: str) -> FrictionParams:
         """The identified set for ``model`` ('m1' … 'm6'); ServoError if BAM published none."""
         params = getattr(self, model, None) if model in FRICTION_MODELS else None
         if not isinstance(params, FrictionParams):
-            have = ", ".join(m for m in FRICTION_MODELS if getattr(self, m) is not None)
+            have = ", ".join(self.identified) or "none"
             raise ServoError(f"servo '{self.name}' has no {model} parameters (published: {have})")
         return params
 

@@ -31,14 +31,17 @@ def _arm(justina, mass: float = 0.25, **actuators: object) -> SimulatedArm:
 # -- data ------------------------------------------------------------------------------------------
 
 
-def test_every_shipped_servo_loads_with_bams_values():
-    assert shipped_servos() == ["mx106", "mx64", "xl320", "xl330"]
+def test_every_shipped_servo_loads_with_bams_values_or_a_datasheet_band():
+    assert shipped_servos() == ["mx106", "mx64", "xl320", "xl330", "xm430", "xm540"]
     for name in shipped_servos():
         servo = load_servo(name)
         sets = [m for m in FRICTION_MODELS if getattr(servo, m) is not None]
-        assert sets, name
+        assert (servo.band is None) == bool(sets), f"{name}: BAM's identified sets or a datasheet band, one of them"
         for m in sets:
             assert len(servo.friction(m).commit) == 40
+        if servo.band is not None:
+            params, identified = servo.budget_params("m6")
+            assert not identified and params.commit is None and params.friction_base == servo.band.friction_base
     # Spot checks against bam/params/<servo>/m6.json, the figures issue 11 quotes.
     mx106 = load_servo("mx106").friction("m6")
     assert mx106.friction_stribeck == 0.12195409579603411

@@ -516,8 +516,10 @@ def _estimator(justina, **settings):
     from armscale.services.estimator.core import MassEstimator
 
     profile, robot = justina
-    return MassEstimator(robot, profile.smo_lambda, profile.smo_alpha, profile.grasp_point(),
-                         EstimatorConfig(**settings), H, np.array(profile.grasp_pose))
+    # Justina's ideal plant: torque sources, as a deployment on it resolves model 'auto' (deploy/friction_choice.py).
+    config = EstimatorConfig(**{"friction": {"model": "none"}, **settings})
+    return MassEstimator(robot, profile.smo_lambda, profile.smo_alpha, profile.grasp_point(), config, H,
+                         np.array(profile.grasp_pose))
 
 
 def test_every_method_the_config_names_is_registered_once_in_order():
@@ -632,7 +634,8 @@ def test_the_service_puts_the_state_before_the_mass_work_with_the_payload_held_s
     profile, robot = justina
     context = ServiceContext(None, Keys("justina"), profile, robot,  # type: ignore[arg-type]
                              HeartbeatConfig(), 1.0 / H, logging.getLogger("test"))
-    service = EstimatorService(context, EstimatorConfig(), EstimatorServiceConfig(tare_file="/nonexistent/tare.json"))
+    torque_sources = EstimatorConfig.model_validate({"friction": {"model": "none"}})
+    service = EstimatorService(context, torque_sources, EstimatorServiceConfig(tare_file="/nonexistent/tare.json"))
     mass_steps = []
     mass_step = service.estimator.mass_step
 

@@ -2,17 +2,22 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from armscale.deploy.simulate import SimulationConfig, run
+from armscale.services.estimator import friction_band as friction_band_module
 from armscale.services.estimator.config import FrictionBoundsConfig
 from armscale.services.estimator.friction_band import FrictionBand
 from armscale.services.reporter.reporter import Reporter, ReporterConfig
 from armscale.shared.friction import FrictionBudget
+from armscale.shared.payload import GraspPoint
 from armscale.shared.profiles import load_profile, load_robot
+from armscale.shared.robot_model import RobotModel
 from armscale.shared.schemas.estimate import MassEstimate
-from armscale.shared.servos import load_servo
+from armscale.shared.servos import FrictionParams, Servo, load_servo
 
 H = 0.004
 
@@ -187,3 +192,97 @@ def test_an_aborted_plan_drops_its_own_gesture_only(justina) -> None:
     assert estimator.weighing.running
     estimator.follow_plan(newer.model_copy(update={"aborted": True}))
     assert not estimator.weighing.running
+
+
+# --------------------------------------------------------------------------------------------------
+# A 1-DoF pendulum whose bounds are derived by hand: none of the estimator's torques, budgets or URDF
+
+PENDULUM_LINK_KG = 0.5
+PENDULUM_LINK_COM_M = 0.15
+PENDULUM_HAND_M = 0.30
+GRASP_BEYOND_HAND_M = 0.05
+GRASP_LEVER_M = PENDULUM_HAND_M + GRASP_BEYOND_HAND_M
+STANDARD_GRAVITY = 9.81
+COULOMB_NM = 0.05
+LOAD_SHARE = 0.1
+"""The servo's friction, BAM m1 (f_c) or m3 (f_c + k·|τ_e − τ_m|), in round numbers (MX-106's m3 k is 0.108)."""
+
+PENDULUM_URDF = f"""<?xml version="1.0"?>
+<robot name="pendulum">
+  <link name="base"/>
+  <link name="arm">
+    <inertial><origin xyz="0 0 -{PENDULUM_LINK_COM_M}"/><mass value="{PENDULUM_LINK_KG}"/>
+      <inertia ixx="1e-3" iyy="1e-3" izz="1e-3" ixy="0" ixz="0" iyz="0"/></inertial>
+  </link>
+  <link name="hand"/>
+  <joint name="swing" type="revolute">
+    <parent link="base"/><child link="arm"/><axis xyz="0 1 0"/>
+    <limit effort="10" velocity="5" lower="-3" upper="3"/>
+  </joint>
+  <joint name="wrist" type="fixed">
+    <parent link="arm"/><child link="hand"/><origin xyz="0 0 -{PENDULUM_HAND_M}"/>
+  </joint>
+</robot>
+"""
+
+
+def _pendulum_servo(name: str) -> Servo:
+    params = {"commit": "0" * 40, "kt": 1.0, "R": 1.0, "armature": 0.0, "friction_base": COULOMB_NM,
+              "friction_viscous": 0.2}  # viscous: the band must take q̇ = 0 at rest, or its bounds widen
+    return Servo(name=name, m1=FrictionParams(**params), m3=FrictionParams(**params, load_friction_base=LOAD_SHARE))
+
+
+def _hand_derived_bounds(theta: float, u: float, model: str, delta: float, epsilon: float,
+                         com_radius_m: float) -> tuple[float, float]:
+    """The masses m a pendulum at rest at θ > 0, its motor showing ``u`` > 0, can hold under the promise of
+    friction_band.py, derived here.
+
+    The arm hangs along −z from an axis along +y; rotating by θ takes −z to (−sin θ, 0, −cos θ), so a point r
+    from the axis sits at height −r·cos θ and the torque that holds 1 kg of it is d(−g·r·cos θ)/dθ = g·r·sin θ:
+    G = m_link·g·r_link·sin θ, Y = g·l·sin θ. Moving the CoM by c turns Y into −g·x(c), x the horizontal
+    position, so ρ = g·radius whatever θ.
+
+    The true motor torque is u·(1 + δ'), |δ'| ≤ δ; at rest the friction f = G + m·Y − τ_m is at most the budget,
+    up to (1 + ε)·B. The links load the joint with τ_e = −(τ_m + f), so |τ_e − τ_m| ≤ 2(1 + δ)·u + (1 + ε)·B and
+    m3's B = f_c + k·|τ_e − τ_m| is largest at B* = (f_c + 2k(1 + δ)·u) / (1 − k(1 + ε)) (m1: k = 0). Hence
+    |u − G − m·Y| ≤ W = (1 + ε)·B* + δ·u, and with Y within ±ρ: m·(Y + ρ) ≥ r − W and m·(Y − ρ) ≤ r + W.
+    """
+    gravity = PENDULUM_LINK_KG * STANDARD_GRAVITY * PENDULUM_LINK_COM_M * math.sin(theta)
+    per_kg = STANDARD_GRAVITY * GRASP_LEVER_M * math.sin(theta)
+    spread = STANDARD_GRAVITY * com_radius_m
+    share = LOAD_SHARE if model == "m3" else 0.0
+    largest_budget = (COULOMB_NM + 2.0 * share * (1.0 + delta) * u) / (1.0 - share * (1.0 + epsilon))
+    width = (1.0 + epsilon) * largest_budget + delta * u
+    r = u - gravity
+    assert per_kg > spread and r > width, "the numbers must keep both bounds finite and above 0"
+    return (r - width) / (per_kg + spread), (r + width) / (per_kg - spread)
+
+
+@pytest.fixture
+def pendulum(tmp_path, monkeypatch) -> RobotModel:
+    path = tmp_path / "pendulum.urdf"
+    path.write_text(PENDULUM_URDF)
+    # The servo's friction is the round numbers above, not a shipped servo's data.
+    monkeypatch.setattr(friction_band_module, "load_servo", _pendulum_servo)
+    return RobotModel(path, "base", "hand", (0.0, 0.0, -STANDARD_GRAVITY))
+
+
+@pytest.mark.parametrize(("model", "delta", "epsilon", "com_radius_m"), [
+    ("m1", 0.0, 0.0, 0.0), ("m3", 0.0, 0.0, 0.0), ("m1", 0.1, 0.25, 0.02), ("m3", 0.1, 0.25, 0.02),
+])
+def test_a_pendulum_at_rest_gets_the_bounds_derived_by_hand(pendulum, model, delta, epsilon, com_radius_m):
+    """0.4 kg at the grasp point, the motor showing what holds it plus some friction the approach left: the
+    band's bounds are the hand-derived ones; and mirrored (−θ, −u) they are the same."""
+    theta, held_kg, friction_left_nm = 0.6, 0.4, -0.03
+    u = (PENDULUM_LINK_KG * PENDULUM_LINK_COM_M + held_kg * GRASP_LEVER_M) * STANDARD_GRAVITY * math.sin(theta) \
+        - friction_left_nm
+    expected = _hand_derived_bounds(theta, u, model, delta, epsilon, com_radius_m)
+    assert expected[0] < held_kg < expected[1]
+    config = FrictionBoundsConfig(model=model, servos=["pendulum_servo"], torque_constant_uncertainty=delta,
+                                  friction_uncertainty=epsilon, com_radius_m=com_radius_m)
+    grasp = GraspPoint("hand", np.array([0.0, 0.0, -GRASP_BEYOND_HAND_M]))
+    for sign in (1.0, -1.0):
+        band = FrictionBand(pendulum, grasp, config, None, H)
+        _feed(band, np.array([sign * theta]), np.array([sign * u]))
+        assert band.bounds is not None
+        assert (band.bounds.low_kg, band.bounds.high_kg) == pytest.approx(expected, rel=1e-9)

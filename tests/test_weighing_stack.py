@@ -17,7 +17,8 @@ from stack_helpers import GRASP_POSE, free_port, plain_session, query_report, st
 
 from armscale.deploy.calibrate_command import request_gesture
 from armscale.deploy.client import SERVICES, StackClient
-from armscale.deploy.config import DeploymentConfig
+from armscale.deploy.config import ConfigError, DeploymentConfig
+from armscale.deploy.deployment import check_deployment
 from armscale.deploy.record import McapRecorder, deployment_attachments
 from armscale.deploy.replay import read_recording, replay
 from armscale.deploy.supervisor import Supervisor
@@ -66,8 +67,9 @@ def encode_map(payload: dict) -> bytes:
 
 
 def test_the_deployment_refuses_a_gesture_without_friction_and_expands_the_calibration_file(tmp_path):
-    with pytest.raises(ValidationError, match=r"gesture\.enabled"):
-        DeploymentConfig.model_validate({"gesture": {"enabled": True}})
+    ideal_plant_gesture = DeploymentConfig.model_validate({"gesture": {"enabled": True}})
+    with pytest.raises(ConfigError, match=r"gesture\.enabled: .*ideal actuators"):
+        check_deployment(ideal_plant_gesture)
     config = DeploymentConfig.model_validate({
         "gesture": {"enabled": True}, "estimator": {"friction": {"model": "m6"}},
         "estimator_service": {"calibration_file": str(tmp_path / "{robot}-calibration.json")},

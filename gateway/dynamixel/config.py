@@ -39,6 +39,11 @@ class ModelConfig(BaseModel):
     fast_sync_read_firmware: int | None = Field(
         default=None, ge=0, le=255, description="First firmware version answering Fast Sync Read; none: never."
     )
+    servo: str | None = Field(
+        default=None, min_length=1,
+        description="Its friction data in shared/actuators/ (e.g. 'mx64'), for the estimator's friction model; none: "
+        "the deployment must name [estimator.friction] model itself.",
+    )
 
 
 class DynamixelConfig(BaseModel):
@@ -84,5 +89,5 @@ class DynamixelConfig(BaseModel):
         for name, extra in self.models.items():
             table[name] = ct.MotorModel(name, extra.model_number, extra.current_unit_a,
                                         extra.torque_constant_nm_per_a, extra.max_current_units,
-                                        extra.fast_sync_read_firmware)
+                                        extra.fast_sync_read_firmware, extra.servo)
         return table

@@ -103,6 +103,7 @@ class MotorModel:
     default to override per joint once measured. ``fast_sync_read_firmware`` is the first firmware
     version that answers Fast Sync Read (0x8A), None for a model that never does (e-Manual, Protocol
     2.0, "Fast Sync Read": X430/540 from v45, X330 from v46, P series from v12; MX(2.0) is not listed).
+    ``servo`` names the model's data in ``shared/actuators/`` (friction, drive), None where armscale has none.
     """
 
     name: str
@@ -111,6 +112,7 @@ class MotorModel:
     torque_constant_nm_per_a: float
     max_current_units: int
     fast_sync_read_firmware: int | None = None
+    servo: str | None = None
 
     def answers_fast_sync_read(self, firmware_version: int) -> bool:
         return self.fast_sync_read_firmware is not None and firmware_version >= self.fast_sync_read_firmware
@@ -119,9 +121,9 @@ class MotorModel:
 MODELS: dict[str, MotorModel] = {
     model.name: model
     for model in (
-        MotorModel("XM430-W350", 1020, 0.00269, 4.1 / 2.3, 1193, fast_sync_read_firmware=45),
-        MotorModel("XM540-W270", 1120, 0.00269, 10.6 / 4.4, 2047, fast_sync_read_firmware=45),
-        MotorModel("MX-64(2.0)", 311, 0.00336, 6.0 / 4.1, 1941),
-        MotorModel("MX-106(2.0)", 321, 0.00336, 8.4 / 5.2, 2047),
+        MotorModel("XM430-W350", 1020, 0.00269, 4.1 / 2.3, 1193, fast_sync_read_firmware=45, servo="xm430"),
+        MotorModel("XM540-W270", 1120, 0.00269, 10.6 / 4.4, 2047, fast_sync_read_firmware=45, servo="xm540"),
+        MotorModel("MX-64(2.0)", 311, 0.00336, 6.0 / 4.1, 1941, servo="mx64"),
+        MotorModel("MX-106(2.0)", 321, 0.00336, 8.4 / 5.2, 2047, servo="mx106"),
     )
 }

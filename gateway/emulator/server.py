@@ -75,6 +75,8 @@ class DynamixelEmulator:
         seed: seed of the encoder noise and of the fault dice.
         plant_config: override the plant's sampling/encoder/torque settings (default: the profile's).
         actuators: the servos' model (default: ideal), on the profile's plant; not with ``plant_config``.
+        link_mass_spread: the plant's links off the URDF's by up to ±this (``PlantConfig.link_mass_spread``); not
+            with ``plant_config``.
         held_until_torque: the arm is held still at ``initial_pose`` (by a stand, by hand) until a
             motor first has its torque enabled; without it, an arm not at a rest pose starts falling.
         wire_time: reply at the pace of a real bus at ``baud`` (module docstring), rather than at once.
@@ -97,6 +99,7 @@ class DynamixelEmulator:
         seed: int = 0,
         plant_config: PlantConfig | None = None,
         actuators: ActuatorConfig | None = None,
+        link_mass_spread: float = 0.0,
         held_until_torque: bool = False,
         wire_time: bool = False,
     ) -> None:
@@ -139,11 +142,12 @@ class DynamixelEmulator:
         self.wire_time = wire_time
         self.firmware_version = firmware_version
         self.return_delay_units = round(return_delay_us / 2.0)
-        if plant_config is not None and actuators is not None:
-            raise ValueError("give the actuators inside plant_config, or plant_config=None")
+        if plant_config is not None and (actuators is not None or link_mass_spread):
+            raise ValueError("give the actuators and the link mass spread inside plant_config, or plant_config=None")
         if plant_config is None:
             plant_config = profile_plant_config(
-                self.profile, PlantConfig(sample_rate_hz=PHYSICS_RATE_HZ, actuators=actuators or ActuatorConfig()),
+                self.profile, PlantConfig(sample_rate_hz=PHYSICS_RATE_HZ, actuators=actuators or ActuatorConfig(),
+                                          link_mass_spread=link_mass_spread),
                 seed=seed,
             )
         self.plant = SimulatedArm(robot, self.profile.payload(mass_kg), plant_config)

@@ -11,6 +11,10 @@ With servo actuators (``config.actuators.set`` ≠ 'ideal', :mod:`~armscale.gate
 the joints also carry rotor inertia (Pinocchio's ``model.armature``), a true torque constant off the
 nominal one, a Present Current sensor, and gearbox friction with stick-slip — see
 :meth:`SimulatedArm._friction` for how that is integrated. 'ideal' runs exactly the code it always did.
+
+``link_mass_spread`` gives the plant links that are not the URDF's (issue #25): each moving link's mass and
+rotational inertia times its own seeded factor, on the plant's copy of the model only (whoever built the plant keeps
+the nominal one), before the payload joins the gripper's link, so the object's mass and grasp point stay as given.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from armscale.gateway.sim.actuators import ActuatorConfig, JointActuators, noise_rng
+from armscale.gateway.sim.actuators import LINK_MASS_PART, ActuatorConfig, JointActuators, noise_rng
 from armscale.shared.joint_sample import JointSample
 from armscale.shared.payload import Payload
 from armscale.shared.profiles import RobotProfile
@@ -57,6 +61,10 @@ class PlantConfig(BaseModel):
     actuators: ActuatorConfig = Field(
         default_factory=ActuatorConfig, description="Servo models per joint; default: ideal torque sources."
     )
+    link_mass_spread: float = Field(
+        default=0.0, ge=0.0, lt=1.0, description="Each link's true mass and rotational inertia times "
+        "1 + U(−this, this), seeded (the plant's model only; the estimator keeps the URDF's); 0: the URDF's.",
+    )
 
 
 @dataclass(frozen=True)
@@ -81,6 +89,13 @@ def profile_plant_config(profile: RobotProfile, base: PlantConfig | None = None,
     servos = profile.servos if config.actuators.servos is None else config.actuators.servos
     actuators = config.actuators.model_copy(update={"servos": servos, "seed": config.seed})
     return config.model_copy(update={"actuators": actuators})
+
+
+def link_mass_factors(bodies: int, spread: float, seed: int) -> np.ndarray:
+    """True over nominal link mass (bodies,): 1 + U(−spread, spread) each, from the seed's own stream (ones at 0)."""
+    if spread == 0:
+        return np.ones(bodies)
+    return 1.0 + np.random.default_rng([seed, LINK_MASS_PART]).uniform(-spread, spread, size=bodies)
 
 
 class TorqueActuator:
@@ -130,7 +145,10 @@ class SimulatedArm:
 
     def __init__(self, robot: RobotModel, payload: Payload, config: PlantConfig) -> None:
         self.config = config
-        self.empty_robot = robot
+        self.link_mass_factor = link_mass_factors(robot.model.njoints - 1, config.link_mass_spread, config.seed)
+        """Each moving link's true mass over the URDF's (n,)."""
+        # The payload joins the plant's own (perturbed) copy in _loaded, at its frame: the object stays as given.
+        self.empty_robot = robot.with_link_masses_scaled(self.link_mass_factor) if config.link_mass_spread else robot
         self.servos = None if config.actuators.set == "ideal" else JointActuators(config.actuators, robot.n,
                                                                                    config.noise_stream)
         self.robot = self._loaded(payload)

@@ -11,8 +11,9 @@ from armscale.services.estimator.ekf import EKFConfig
 from armscale.services.estimator.smo import SMOConfig
 
 Method = Literal["lsq", "smo", "paper", "momentum"]
-FrictionModel = Literal["none", "m1", "m2", "m3", "m4", "m5", "m6"]
 """The mass methods (services/estimator/methods/), by the name ``method`` takes."""
+FrictionModel = Literal["auto", "none", "m1", "m2", "m3", "m4", "m5", "m6"]
+"""A BAM model, ``none`` (torque sources), or ``auto``: what the deployment's gateway says its servos are."""
 
 
 class FrictionBoundsConfig(BaseModel):
@@ -21,10 +22,13 @@ class FrictionBoundsConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     model: FrictionModel = Field(
-        default="none",
-        description="BAM friction model whose budget bounds the mass ('m1' … 'm6', data in shared/actuators/), or "
-        "'none' for torque sources. With one, a mass is published only where the friction leaves it no wider "
-        "than its σ allows; otherwise the estimate says friction_band and gives the bounds.",
+        default="auto",
+        description="BAM friction model whose budget bounds the mass ('m1' … 'm6', data in shared/actuators/), "
+        "'none' for torque sources, or 'auto': the servos the gateway drives (a Dynamixel gateway's motor models, "
+        "the sim plant's actuators), chosen where the deployment is loaded and logged with why. With a model, a "
+        "mass is published only where the friction leaves it no wider than its σ allows; otherwise the estimate "
+        "says friction_band and gives the bounds. A servo BAM never identified gets a datasheet band and its "
+        "estimates say friction_unmodelled.",
     )
     servos: list[str] | None = Field(
         default=None, description="Servo per joint (shared/actuators/ names); default: the robot profile's."

@@ -28,7 +28,7 @@ import numpy as np
 from armscale.services.estimator.calibration import CalibrationData
 from armscale.services.estimator.config import EstimatorConfig
 from armscale.services.estimator.ekf import ExtendedKalmanFilter
-from armscale.services.estimator.friction_band import FrictionBand
+from armscale.services.estimator.friction_band import FrictionBand, unidentified_servos
 from armscale.services.estimator.gesture_weighing import GestureWeighing
 from armscale.services.estimator.lowpass import WindowedSlope
 from armscale.services.estimator.methods import REGISTRY
@@ -114,6 +114,8 @@ class MassEstimator:
         self._fault_torque = np.zeros(n)
         self._still = False
         self.band = self._friction_band(config, servos)
+        self.unidentified_servos = [] if self.band is None else unidentified_servos(config.friction, servos, n)
+        """Servos whose friction is a datasheet band, not BAM's fit: nothing weighed with them is published."""
         self.weighing = self._gesture_weighing(config, servos, calibration)
         self._changes_seen = 0
         self._track: np.ndarray | None = None
@@ -249,7 +251,11 @@ class MassEstimator:
             self._update_fault_torque(tracker)
         tau_o, mass, std, reason = estimate
         publishable = max(self.config.max_relative_std * abs(mass or 0.0), self.config.std_floor_kg)
-        if (self.method.has_std or self.band is not None) and mass is not None and std > publishable:
+        if self.unidentified_servos and reason in ("still", "weighed", "friction_band"):
+            # The band only guesses the friction's shape: its bounds hold, a point inside them is no measurement,
+            # and bounds too wide to settle are so for that reason first.
+            mass, reason = None, "friction_unmodelled"
+        elif (self.method.has_std or self.band is not None) and mass is not None and std > publishable:
             mass, reason = None, self._unpublishable(reason)
         # A method without a tracker holds nothing and detects no change: the tick's defaults.
         fit = (0.0, 0, None, None, None) if tracker is None else (

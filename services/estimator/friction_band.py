@@ -75,18 +75,32 @@ class MassBounds:
 
 
 def friction_servos(friction: FrictionBoundsConfig, profile_servos: list[str] | None, n: int) -> list[FrictionParams]:
-    """Each joint's parameters (n,) of ``friction.model``, for its servo (``friction.servos`` or the profile's).
+    """Each joint's parameters (n,) of ``friction.model``, for its servo (``friction.servos`` or the profile's):
+    BAM's identified set, or the servo's datasheet band where BAM has none (:func:`unidentified_servos`).
 
-    Raises ValueError (ServoError) with one line naming what is missing: no servos, the wrong count, an
-    unknown servo, or a servo BAM published no such model for.
+    Raises ValueError (ServoError) with one line naming what is missing: an unresolved ``auto``, no servos, the
+    wrong count, an unknown servo, or a servo with neither such a model nor a band.
     """
+    return [load_servo(name).budget_params(friction.model)[0] for name in _servo_names(friction, profile_servos, n)]
+
+
+def unidentified_servos(friction: FrictionBoundsConfig, profile_servos: list[str] | None, n: int) -> list[str]:
+    """The servos (sorted, once each) whose budget under ``friction.model`` is a datasheet band, not BAM's fit."""
+    names = _servo_names(friction, profile_servos, n)
+    return sorted({name for name in names if not load_servo(name).budget_params(friction.model)[1]})
+
+
+def _servo_names(friction: FrictionBoundsConfig, profile_servos: list[str] | None, n: int) -> list[str]:
+    if friction.model == "auto":
+        raise ServoError("model 'auto' is resolved where the deployment is loaded (its gateway names the servos); "
+                         "give the estimator a model or 'none'")
     servos = friction.servos if friction.servos is not None else profile_servos
     if servos is None:
         raise ServoError(f"model {friction.model} needs each joint's servo, and neither [estimator.friction] "
                          "servos nor the robot profile names them")
     if len(servos) != n:
         raise ServoError(f"model {friction.model} needs {n} servos, one per joint, got {servos}")
-    return [load_servo(name).friction(friction.model) for name in servos]
+    return servos
 
 
 SLIDING_SPEED = 0.1
@@ -96,6 +110,11 @@ STUCK_SPEED = 0.01
 """rad/s: a joint counts as stuck through a block if |q̇| stays below this (half the stillness threshold)."""
 MAX_PAYLOAD_KG = 2.0
 """The budget's load is bracketed by the masses still possible; before any bound, by 0 … this."""
+MAX_BUDGET_PASSES = 1000
+"""Passes of the rest budget's fixed point at most: BAM's load shares (about 0.1) reach it in about 12, a share
+of 0.97 in about 900; a joint still growing after them is taken as unbounded."""
+BUDGET_TOLERANCE = 1e-12
+"""The rest budget's fixed point is reached when a pass grows it by less than this share."""
 
 
 class FrictionBand:
@@ -218,17 +237,25 @@ class FrictionBand:
         """An upper bound (n,) N·m on the budget of a servo at rest showing ``u`` (n,) N·m, whatever it holds.
 
         The budget grows with the motor torque τ_m = k·u (k within 1 ± δ) and with the load τ_e the links put
-        on the joint, which at rest is −(τ_m + f), so at most |τ_m| + budget in size. Starting from τ_e = −τ_m
-        and taking the load at that bound twice more converges: a load's own share of the budget is a few
-        percent (BAM's MX-106 m6: 0.02 + 0.09 at rest), so the third pass adds well under 1% of the second.
+        on the joint, which at rest is −(τ_m + f), so at most |τ_m| + (1 + ε)·budget in size. The bound is the
+        fixed point of taking the load at that size: from τ_e = −τ_m each pass adds the load's share (BAM's
+        MX-106 m3: 0.11) of the last pass's increase. Stopping after a fixed number of passes would fall short
+        of the fixed point (three passes missed 0.1% of m3's budget, and so masses the model allows: the
+        1-DoF pendulum of tests/test_friction_band.py), so it runs until the budget stops growing. A share of
+        1 or more never converges: friction could then hold any load, and the budget is infinite.
         """
         tau_m = u * (1.0 + self.delta)
         still = np.zeros_like(u)
         budget = self.budget(tau_m, -tau_m, still)
-        for _ in range(2):
+        converged = np.zeros(u.shape, dtype=bool)
+        for _ in range(MAX_BUDGET_PASSES):
             load = np.sign(u) * (np.abs(tau_m) + (1.0 + self.epsilon) * budget)
-            budget = np.maximum(budget, self.budget(tau_m, -load, still))
-        return budget
+            grown = np.maximum(budget, self.budget(tau_m, -load, still))
+            converged = grown - budget <= BUDGET_TOLERANCE * grown
+            budget = grown
+            if converged.all():
+                return budget
+        return np.where(converged, budget, math.inf)
 
 
 def mass_bounds(r: np.ndarray, payload: np.ndarray, spread: np.ndarray, width: np.ndarray) -> tuple[float, float]:

@@ -6,7 +6,9 @@ States:
   2σ (σ the newest estimate's, floored at 1 g) of the window's mean. The value is the newest.
 * ``no_object``: settled at a mass within max(no_object_kg, 3σ) of zero.
 * ``uncertain``: the estimator says the servos' friction leaves the mass anywhere in [``low_kg``, ``high_kg``]
-  (``friction_band``), or that no mass explains the torques (``friction_mismatch``): no value settles.
+  (``friction_band``), that no mass explains the torques (``friction_mismatch``), that the servos' torque
+  constants are not calibrated (``uncalibrated``), or that their friction is a datasheet band, not a model
+  (``friction_unmodelled``): no value settles.
 * ``estimating``: still, or between valid estimates, but not settled yet.
 * ``moving``: the arm moves; ``mass_kg`` is the last settled value if there is one (``from_settled``).
 * ``invalid``: nothing usable: no estimate yet, a stale estimator, or a pose where the weight
@@ -131,7 +133,7 @@ class Reporter:
             self._state = "moving"
         elif reason in ("still", "weighed") and estimate.mass_kg is not None:
             self._state = self._still(estimate, wall_time)
-        elif reason in ("friction_band", "friction_mismatch", "uncalibrated"):
+        elif reason in ("friction_band", "friction_mismatch", "uncalibrated", "friction_unmodelled"):
             self._window.clear()
             self._state = "uncertain"
         elif reason in ("ill_conditioned", "theta_threshold", "speed_gate"):

@@ -43,8 +43,8 @@ class MassEstimate(WireMessage):
     std_kg: float | None = Field(ge=0, le=100, description="Its standard deviation, kg; null when unknown.")
     reason: str = Field(
         min_length=1, max_length=32,
-        description="still | moving (valid); settling | uncertain | ill_conditioned | speed_gate | theta_threshold | "
-        "friction_band | friction_mismatch.",
+        description="still | moving | weighed (valid); weighing | uncalibrated | settling | uncertain | "
+        "ill_conditioned | speed_gate | theta_threshold | friction_band | friction_mismatch | friction_unmodelled.",
     )
     method: str = Field(min_length=1, max_length=16, description="Estimation method (lsq, smo, paper, momentum).")
     payload_changes: int = Field(default=0, ge=0, description="Grasps and releases detected since it started.")
