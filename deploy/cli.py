@@ -523,7 +523,7 @@ def _emulate(args: argparse.Namespace) -> int:
     from armscale.gateway.emulator import DynamixelEmulator, FaultConfig, serve_until_signal
     from armscale.gateway.sim.actuators import ActuatorConfig
     from armscale.shared.realtime import RealtimeConfig, apply_realtime
-    from armscale.shared.service import configure_logging
+    from armscale.shared.service import configure_logging, freeze_startup_objects
 
     if not 0.0 <= args.mass <= 100.0 or not math.isfinite(args.mass):
         raise UsageError(f"--mass must be between 0 and 100 kg, got {args.mass}")
@@ -550,10 +550,7 @@ def _emulate(args: argparse.Namespace) -> int:
         raise UsageError(f"--realtime must be a priority within 1-98, got {args.realtime}")
     log = configure_logging("emulator")
     apply_realtime(None if args.realtime is None else RealtimeConfig(priority=args.realtime), log)
-    if args.wire_time:
-        # A reply waits for its wire time and then needs the GIL back; the physics thread would keep it up to the
-        # 5 ms switch interval, longer than a reply's timeout at these baud rates.
-        sys.setswitchinterval(1e-4)
+    freeze_startup_objects()  # a full collection of the imports stalled the bus past the gateway's reply timeout
     return serve_until_signal(emulator, commands=sys.stdin if args.stdin else None)
 
 

@@ -41,6 +41,13 @@ SMOOTHING_S = 0.2
 well inside the 5 mrad rest band of ``summarize``."""
 
 
+BUS_PRIORITY = 50
+"""The emulated bus's SCHED_FIFO priority (the deployment's gateway's, where it names one). It stands for motors,
+which answer whatever the computer is doing; on the normal scheduler, on two busy cores, it answered late: a
+calibrated demo saw 850-3900 reply timeouts (1-5% of transactions) and lost the gesture's samples, against 170
+in real time. Where real time is not permitted the bus logs so and runs without it."""
+
+
 class DemoRefusedError(RuntimeError):
     """The stack refused a step of the demo (a calibration pass, the gesture); the message says why."""
 
@@ -167,12 +174,11 @@ def run_demo(config: DeploymentConfig, options: DemoOptions) -> dict[str, object
             from armscale.gateway.dynamixel.config import JointConfig
             from armscale.gateway.emulator import DEFAULT_MODELS
 
-            # A deployment that schedules its gateway in real time gets a bus that is not starved either.
             gateway_realtime = config.realtime.get("gateway")
+            priority = BUS_PRIORITY if gateway_realtime is None or gateway_realtime.priority is None \
+                else gateway_realtime.priority
             emulator = stack.enter_context(EmulatedBus(
-                config.robot, options.mass_kg, options.actuators, config.gateway.plant.seed,
-                None if gateway_realtime is None else gateway_realtime.priority,
-            ))
+                config.robot, options.mass_kg, options.actuators, config.gateway.plant.seed, priority))
             config.gateway.kind = "dynamixel"
             config.gateway.dynamixel.port = emulator.port_path
             config.gateway.dynamixel.joints = [

@@ -28,7 +28,15 @@ from armscale.services.reporter.service import ReporterService
 from armscale.shared.heartbeat import LocalBeats
 from armscale.shared.keys import Keys
 from armscale.shared.realtime import apply_realtime
-from armscale.shared.service import EXIT_CONFIG, Service, ServiceContext, StopFlag, configure_logging, end_process
+from armscale.shared.service import (
+    EXIT_CONFIG,
+    Service,
+    ServiceContext,
+    StopFlag,
+    configure_logging,
+    end_process,
+    freeze_startup_objects,
+)
 from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
 
 
@@ -92,7 +100,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         context = ServiceContext(session, Keys(config.robot), profile, robot, config.heartbeat,
                                  config.gateway.plant.sample_rate_hz, log, local_beats=_supervisor_pipe(),
                                  watch_router=config.zenoh.mode == "client", loop_qos=config.zenoh.loop)
-        code = BUILDERS[args.service](context, deployment).run(stop)
+        service = BUILDERS[args.service](context, deployment)
+        freeze_startup_objects()
+        code = service.run(stop)
     end_process(code)
 
 

@@ -7,6 +7,7 @@ main loop takes from it.
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 import queue
@@ -166,3 +167,16 @@ def end_process(code: int) -> NoReturn:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+
+
+def freeze_startup_objects() -> None:
+    """Leave everything made so far (the imported libraries, the robot model, the built service) out of the
+    cyclic garbage collector's scans from now on.
+
+    A full collection walks every tracked object: with Pinocchio, NumPy, pydantic and Zenoh imported that was
+    50-80 ms in each service (measured in a calibrated emulated-bus demo), a stall of the 250 Hz loop that,
+    added to a busy machine's scheduling, went past the motors' 100 ms Bus Watchdog. What start-up made lives as
+    long as the process, so no collection of it frees anything.
+    """
+    gc.collect()
+    gc.freeze()

@@ -23,3 +23,16 @@ def require(condition: bool, what: str) -> None:
         pytest.fail(f"needs {what}, which this machine lacks; under CI=1 this test must run, not skip",
                     pytrace=False)
     pytest.skip(f"needs {what}")
+
+
+REALTIME = "real-time priority (SCHED_FIFO, CAP_SYS_NICE)"
+
+
+def realtime_permitted() -> bool:
+    """Whether this process may take SCHED_FIFO (it is left on the normal scheduler either way)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True

@@ -296,6 +296,72 @@ def test_emulated_bus_runs_on_the_same_servo_models(justina, actuators):
     np.testing.assert_allclose(emulator.plant.q, q0, atol=1e-12)
     register_step = emulator.plant.actuator.step  # the plant's own 10-bit torque register, N·m
     for motor in emulator.motors:  # Present Current: the drive's current, ±2 counts of noise, both registers' rounding
-        current = motor.get(ct.PRESENT_CURRENT)
+        current = emulator.read_register(motor.id, ct.PRESENT_CURRENT)  # as a request reads it: the newest tick's
         current = current - 65536 if current >= 32768 else current
         assert abs(current - goal[motor.id]) <= 2 + 1 + 0.5 * register_step[motor.joint] / motor.torque_per_unit
+
+
+# -- a plant that is not the estimator's (issue #25) ---------------------------------------------------
+
+
+def test_per_joint_friction_scales_are_given_or_drawn_seeded_within_their_range() -> None:
+    from pydantic import ValidationError
+
+    from armscale.gateway.sim.actuators import joint_friction_scales
+
+    given = ActuatorConfig(set="m6", friction_scale=2.0, friction_scales=[0.5, 1.0, 1.5])
+    np.testing.assert_allclose(joint_friction_scales(given, 3), [1.0, 2.0, 3.0])
+    with pytest.raises(ServoError, match="needs 7 values"):
+        joint_friction_scales(given, 7)
+    drawn = [joint_friction_scales(ActuatorConfig(set="m6", friction_scale_range=(0.7, 1.4), seed=s), 7)
+             for s in (0, 0, 1)]
+    assert np.all((drawn[0] >= 0.7) & (drawn[0] <= 1.4)) and np.ptp(drawn[0]) > 0.1
+    np.testing.assert_array_equal(drawn[0], drawn[1])
+    assert not np.allclose(drawn[0], drawn[2])
+    with pytest.raises(ValidationError, match="not both"):
+        ActuatorConfig(set="m6", friction_scales=[1.0] * 7, friction_scale_range=(0.7, 1.4))
+    with pytest.raises(ValidationError, match=r"\[low, high\]"):
+        ActuatorConfig(set="m6", friction_scale_range=(1.4, 0.7))
+
+
+def test_a_parameter_spread_moves_each_bam_parameter_of_each_joint_within_it() -> None:
+    from armscale.gateway.sim.actuators import PERTURBED_PARAMS, perturbed_params
+
+    published = [load_servo("mx64").friction("m6"), load_servo("mx106").friction("m6")]
+    assert perturbed_params(published, 0.0, np.random.default_rng(0)) == published
+    moved = perturbed_params(published, 0.2, np.random.default_rng(0))
+    ratios = []
+    for before, after in zip(published, moved, strict=True):
+        for name in PERTURBED_PARAMS:
+            if getattr(before, name):
+                ratios.append(getattr(after, name) / getattr(before, name))
+        assert (after.kt, after.R) == (before.kt, before.R)  # BAM's voltage model: the plant does not use it
+    ratios = np.array(ratios)
+    assert np.all((ratios >= 0.8) & (ratios <= 1.2)) and np.ptp(ratios) > 0.2
+
+
+def test_links_off_the_urdf_keep_their_centres_of_mass(justina) -> None:
+    from armscale.shared.robot_model import RobotModelError
+
+    _, robot = justina
+    factors = np.linspace(0.9, 1.1, robot.n)
+    heavier = robot.with_link_masses_scaled(factors)
+    for i, factor in enumerate(factors, start=1):
+        before, after = robot.model.inertias[i], heavier.model.inertias[i]
+        assert after.mass == pytest.approx(before.mass * factor)
+        np.testing.assert_allclose(after.lever, before.lever)
+        np.testing.assert_allclose(after.inertia, before.inertia * factor)
+    assert robot.model.inertias[1].mass != heavier.model.inertias[1].mass, "the original is left as it was"
+    for bad in (np.ones(robot.n - 1), np.r_[np.ones(robot.n - 1), 0.0], np.r_[np.ones(robot.n - 1), np.nan]):
+        with pytest.raises(RobotModelError, match="link mass factors"):
+            robot.with_link_masses_scaled(bad)
+
+
+@pytest.mark.parametrize("option", [["--friction-scale-range", "0.7", "1.4"], ["--friction-param-spread", "0.2"],
+                                    ["--torque-constant-spread", "0.1"]])
+def test_servo_mismatch_options_need_servos(option, capsys) -> None:
+    from armscale.deploy.cli import main
+
+    assert main(["simulate", "--duration", "1", *option]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{option[0]} needs --actuators m1..m6" in err

@@ -13,6 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from needs import REALTIME, realtime_permitted, require
 from stack_helpers import GRASP_POSE, free_port, plain_session, query_report, stack_config
 
 from armscale.deploy.client import SERVICES, StackClient
@@ -323,16 +324,25 @@ def test_demo_on_the_emulated_dynamixel_bus_is_accurate_and_replays(tmp_path):
     assert abs(replayed["estimated_mass_kg"] - live) <= 0.005 * live, replayed
 
 
+CONTROL_LOOP_REALTIME = {"gateway": {"priority": 50}, "estimator": {"priority": 45}, "controller": {"priority": 45}}
+"""The loop's processes in real time, as docs/safety.md asks of a deployment on servos: the emulated bus (at the
+gateway's priority) takes most of a core at 1 kHz, and two cores on the normal scheduler left the rest of the loop
+starved (commands stale, the gesture's samples lost, the calibration refused)."""
+
+
 def test_a_calibrated_demo_on_emulated_m6_servos_weighs_within_3_percent(tmp_path):
     """``armscale demo --gateway dynamixel --actuators m6 --calibrate 0.25 --record``: the bus (in a process of its
     own) has BAM's m6 friction and torque constants up to 10% off; the calibration's two passes on it, then the
     gesture weighs 0.25 kg, and the report is settled within 3%, with bounds that hold the mass. The calibration
     is kept beside the recording and in it, and the replay weighs with it from where the live estimator did."""
+    require(realtime_permitted(), REALTIME)
     recording = tmp_path / "calibrated.mcap"
     stale = tmp_path / "calibrated.calibration.json"
     stale.write_text("not a calibration: an earlier run's leftover, replaced")
-    summary = run_demo(stack_config(free_port()), DemoOptions(mass_kg=0.25, gateway="dynamixel", actuators="m6",
-                                                              calibrate_kg=0.25, live=False, record=recording))
+    config = stack_config(free_port()).model_dump()
+    config = DeploymentConfig.model_validate({**config, "realtime": CONTROL_LOOP_REALTIME})
+    summary = run_demo(config, DemoOptions(mass_kg=0.25, gateway="dynamixel", actuators="m6", calibrate_kg=0.25,
+                                           live=False, record=recording))
     assert summary["report_state"] == "settled" and summary["final_reason"] == "weighed", summary
     assert abs(summary["error_pct"]) <= 3.0, summary
     assert summary["low_kg"] <= 0.25 <= summary["high_kg"], summary
@@ -345,12 +355,13 @@ def test_a_calibrated_demo_on_emulated_m6_servos_weighs_within_3_percent(tmp_pat
 def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_mass():
     """The Dynamixel gateway on an emulated bus whose servos have BAM's m6 gearbox friction, torque constants
     off by up to 10% and Present Current's resolution: the live estimator bounds the mass with the friction
-    (``[estimator.friction] model = "m6"``) and the report says ``uncertain``, with bounds that hold it."""
+    (``[estimator.friction] model = "auto"``, the default, takes BAM's m6 for the MX motors the bus answers PING
+    as) and the report says ``uncertain``, with bounds that hold it."""
     summary = run_demo(stack_config(free_port()),
                        DemoOptions(mass_kg=0.25, gateway="dynamixel", actuators="m6", live=False))
-    assert summary["report_state"] == "uncertain"
-    # friction_band with bounds that hold the mass; once, on a loaded machine, friction_mismatch (bounds found
-    # empty: a block the model did not explain), which is still no wrong mass but deserves finding out.
-    assert summary["final_reason"] in ("friction_band", "friction_mismatch")
-    if summary["final_reason"] == "friction_band":
-        assert summary["low_kg"] <= 0.25 <= summary["high_kg"]
+    # Once, on a loaded machine, this ended friction_mismatch (bounds found empty): the bus then lost replies to the
+    # emulator's thread switches and its collector (fixed since: gateway/emulator/server.py SWITCH_INTERVAL_S, the
+    # services' freeze_startup_objects); now the bounds must be there and hold the mass.
+    assert (summary["report_state"], summary["final_reason"]) == ("uncertain", "friction_band"), summary
+    assert summary["friction_bounds"] == "m6", "the default, auto: the MX motors' BAM model"
+    assert summary["low_kg"] <= 0.25 <= summary["high_kg"], summary

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import textwrap
 
-from needs import require
+from needs import REALTIME, realtime_permitted, require
 
 PROBE = textwrap.dedent("""
     import json, logging, os, sys, threading
@@ -47,20 +47,8 @@ def _probe(config: str, who: str = "root", priority_of_parent: int | None = None
     return json.loads(done.stdout)
 
 
-REALTIME = "real-time priority (SCHED_FIFO, CAP_SYS_NICE)"
-
-
-def _permitted() -> bool:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-    except OSError:
-        return False
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    return True
-
-
 def test_priority_and_affinity_reach_the_threads_started_afterwards():
-    require(_permitted(), REALTIME)
+    require(realtime_permitted(), REALTIME)
     cpu = max(os.sched_getaffinity(0))
     seen = _probe(json.dumps({"priority": 10, "cpus": [cpu]}))
     assert seen["missing"] == [] and seen["policy"] == os.SCHED_FIFO and seen["thread_policy"] == os.SCHED_FIFO
@@ -78,7 +66,7 @@ def test_where_not_permitted_it_runs_on_with_one_warning():
 
 
 def test_a_process_that_asks_for_none_drops_an_inherited_priority():
-    require(_permitted(), REALTIME)
+    require(realtime_permitted(), REALTIME)
     seen = _probe("none", priority_of_parent=5)
     assert seen["policy"] == os.SCHED_OTHER and seen["thread_policy"] == os.SCHED_OTHER
     assert any("inherited" in message for _, message in seen["records"])
@@ -86,7 +74,7 @@ def test_a_process_that_asks_for_none_drops_an_inherited_priority():
 
 def test_a_real_time_supervisor_starts_its_services_on_the_normal_scheduler():
     """A child starting at the supervisor's priority would spend its seconds of imports ahead of the loop."""
-    require(_permitted(), REALTIME)
+    require(realtime_permitted(), REALTIME)
     from armscale.shared.realtime import children_on_normal
 
     probe = "import os; print(os.sched_getscheduler(0))"
@@ -122,7 +110,7 @@ def _in_a_thread(body) -> dict:
 
 
 def test_yielding_priority_steps_one_below_and_back_for_its_own_thread_only():
-    require(_permitted(), REALTIME)
+    require(realtime_permitted(), REALTIME)
     from armscale.shared.realtime import YieldingPriority
 
     def loop_thread(seen: dict) -> None:
@@ -141,7 +129,7 @@ def test_yielding_priority_steps_one_below_and_back_for_its_own_thread_only():
 
 
 def test_yielding_priority_leaves_a_normal_or_lowest_priority_thread_as_it_is():
-    require(_permitted(), REALTIME)
+    require(realtime_permitted(), REALTIME)
     from armscale.shared.realtime import YieldingPriority
 
     def at(policy: int, priority: int):

@@ -18,6 +18,7 @@ import math
 import os
 import random
 import select
+import sys
 import threading
 import time
 import tty
@@ -54,6 +55,11 @@ STALE_INPUT_S = 0.1
 """Bytes of an incomplete packet older than this are dropped (the master gave up on them)."""
 SPIN_S = 200e-6
 """wire_time: the last stretch of a wait is spun rather than slept (a sleep overshoots by ~0.1 ms)."""
+SWITCH_INTERVAL_S = 1e-4
+"""The interpreter's thread switch interval while an emulator runs (CPython's default is 5 ms). A request needs the
+bus thread to get the GIL back from the physics thread (a tick costs ~0.5 ms, and a thread behind real time ticks
+back to back); with the default it waited up to 5 ms, beyond the gateway's reply timeout (~3 ms at 1 Mbaud), and on
+a busy machine the stack saw no reply, replies taken for the next motor's, and bus faults."""
 
 
 class DynamixelEmulator:
@@ -161,6 +167,7 @@ class DynamixelEmulator:
         for motor in self.motors:
             motor.power_on(ct.BAUD_RATES[baud], self.return_delay_units, firmware_version, float(q0[motor.joint]))
         write_present(self.plant, self.motors, self._sample)
+        self._present_stale = False
         self._instructions = InstructionHandler(self.motors, self._reboot, self._torque_came_on)
 
         self._lock = threading.RLock()
@@ -172,6 +179,7 @@ class DynamixelEmulator:
         self._slave: int | None = None
         self._wake: tuple[int, int] | None = None
         self._port_path: str | None = None
+        self._switch_interval: float | None = None
         self.started_at = 0.0
         self.packets_received = 0
         self.replies_sent = 0
@@ -189,6 +197,8 @@ class DynamixelEmulator:
         self._wake = os.pipe()
         self._port_path = os.ttyname(slave)
         self._stop.clear()
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
         self.started_at = time.monotonic()
         with self._lock:
             for motor in self.motors:
@@ -217,6 +227,9 @@ class DynamixelEmulator:
             if fd is not None:
                 os.close(fd)
         self._master = self._slave = self._wake = None
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+            self._switch_interval = None
 
     def __enter__(self) -> DynamixelEmulator:
         return self.start()
@@ -271,6 +284,7 @@ class DynamixelEmulator:
             motor = self._instructions.motor(motor_id)
             if motor is None:
                 raise KeyError(f"no motor with id {motor_id}")
+            self._refresh_present()
             return motor.get(reg)
 
     def joint_positions(self) -> np.ndarray:
@@ -323,7 +337,15 @@ class DynamixelEmulator:
 
     def _handle(self, request: Packet | CorruptRequest) -> list[Reply]:
         with self._lock:
+            self._refresh_present()
             return self._instructions.handle(request)
+
+    def _refresh_present(self) -> None:
+        """The present registers from the newest physics tick, written when a request may read them: at the
+        master's rate, not the physics' (42 register writes a tick were a third of the emulator's CPU)."""
+        if self._present_stale:
+            write_present(self.plant, self.motors, self._sample)
+            self._present_stale = False
 
     def _send(self, replies: list[Reply], on_wire: float) -> None:
         """Write ``replies``; with wire_time, each when a bus that carried the request until ``on_wire`` would
@@ -430,4 +452,4 @@ class DynamixelEmulator:
                 )
             else:
                 self._sample = self.plant.step(joint_torques(self.plant, self.motors, self._hold_kp, self._hold_kd))
-            write_present(self.plant, self.motors, self._sample)
+            self._present_stale = True
