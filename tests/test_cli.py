@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -37,6 +38,21 @@ def test_with_no_stack_a_client_fails_fast_with_one_plain_line(command: str) -> 
     assert line.startswith(f"armscale {command}: no Zenoh router answers at tcp/127.0.0.1:") and "armscale up" in line
     assert ".rs" not in line and "Traceback" not in line
     assert "(tried for 1 s)" in line, "a person is kept waiting 1 s for a router, not Zenoh's 5 s"
+
+
+def test_a_client_waits_the_second_it_says_for_a_router_and_no_longer() -> None:
+    """The wait itself, timed in this process (a client's run also pays Python's start, which a loaded machine
+    stretches past any bound): the client's settings give a router 1 s, as its error line says, not Zenoh's 5 s."""
+    from armscale.deploy.cli import CLIENT_CONNECT_S
+    from armscale.shared.zenoh_session import ZenohUnavailableError, open_session
+
+    settings = DeploymentConfig().zenoh.model_copy(update={"connect_timeout_s": CLIENT_CONNECT_S,
+                                                           "connect": [f"tcp/127.0.0.1:{free_port()}"]})
+    started = time.monotonic()
+    with pytest.raises(ZenohUnavailableError, match=r"tried for 1 s"):
+        open_session(settings)
+    took = time.monotonic() - started
+    assert CLIENT_CONNECT_S * 0.9 <= took < CLIENT_CONNECT_S + 2.0, f"{took:.2f} s"
 
 
 def _report(**fields: object) -> MassReport:

@@ -15,7 +15,14 @@ from armscale.gateway.sim.actuators import ActuatorConfig
 from armscale.gateway.sim.plant import PlantConfig, SimulatedArm, profile_plant_config
 from armscale.services.controller.tracking import TrackingController
 from armscale.services.estimator.calibration import CalibrationData
-from armscale.services.estimator.weighing import GestureRecording, PlateauWeigher, ServoCorrection, fit_calibration
+from armscale.services.estimator.weighing import (
+    HOLD_MARGIN_S,
+    VELOCITY_FIT_S,
+    GestureRecording,
+    PlateauWeigher,
+    ServoCorrection,
+    fit_calibration,
+)
 from armscale.shared.gesture import GestureConfig, WeighingGesture, gesture_joints
 from armscale.shared.profiles import load_profile, load_robot, tracking_bandwidth
 from armscale.shared.servos import load_servo
@@ -25,6 +32,10 @@ ROBOT = load_robot(PROFILE)
 GRASP = PROFILE.grasp_point()
 POSE = np.array(PROFILE.grasp_pose)
 M6 = {"plant": {"actuators": {"set": "m6"}}, "estimator": {"friction": {"model": "m6"}}}
+UNLIKE = {"plant": {"actuators": {"set": "m6", "friction_scale_range": (0.7, 1.4)}},
+          "estimator": {"friction": {"model": "m6"}}}
+"""Servos whose friction is BAM's m6 times a factor of each joint's own, drawn in 0.7-1.4 (seed 1: the elbow 1.06,
+the wrist 1.39), under an estimator that assumes BAM's m6 as published: what the calibration must find out."""
 
 
 def test_the_gesture_sweeps_at_its_speed_and_comes_back() -> None:
@@ -110,25 +121,40 @@ def test_noise_on_a_joint_held_still_hardly_moves_the_weighing() -> None:
     assert abs(after - before) < 0.05e-3
 
 
-def test_windows_from_where_the_gateway_held_the_arm_to_their_plateaus_end_are_left_out() -> None:
-    """A gateway that stalled past the motors' Bus Watchdog restarts from zero torque and holds the arm itself for a
-    while (``safe_state`` not ``active``): from there to its plateau's end the sweep is not the plan's."""
+def test_windows_where_the_gateway_held_the_arm_or_the_joint_stuck_are_left_out() -> None:
+    """What acted while the gateway held the arm itself (``safe_state``: a stalled controller, a re-armed Bus
+    Watchdog) was its hold, not the plan's commands; and a window whose swept joint does not slide has less friction
+    than the equation's whole budget. Either window goes; the others stay."""
     params = [load_servo(name).friction("m6") for name in PROFILE.servos]
     weigher = PlateauWeigher(ROBOT, GRASP, "m6", params, 1 / 250)
     recording, gesture, _ = _gesture_on_the_plant(0.25, seed=1)
     every = weigher.equations(recording, gesture, window_s=0.25)
-    first = gesture.plateaus[0]
+    first, second = gesture.plateaus[0], gesture.plateaus[1]
     t = np.array(recording.stamp_s) - gesture.t0
     middle = 0.5 * (first.start_s + first.end_s)
     held = (t >= middle) & (t < middle + 0.1)
     recording.following[:] = list(~held)
+    stuck_from = second.start_s + 1.0
+    stuck = np.flatnonzero((t >= stuck_from) & (t < stuck_from + 0.5))
+    q = np.array(recording.q)
+    q[stuck, second.joint] = q[stuck[0], second.joint]
+    recording.q = list(q)
     kept = weigher.equations(recording, gesture, window_s=0.25)
     dropped = {(e.plateau, e.index) for e in every} - {(e.plateau, e.index) for e in kept}
-    assert dropped and all(plateau == 0 for plateau, _ in dropped)
-    # The plateau's windows that end after the hold began go; those before it stay, as do the other plateaus'.
-    edges = np.linspace(first.start_s, first.end_s, int((first.end_s - first.start_s) // 0.25) + 1)
-    in_first = sorted(e.index for e in every if e.plateau == 0)
-    assert sorted(index for _, index in dropped) == [i for i in in_first if edges[i + 1] >= middle]
+    assert {(e.plateau, e.index) for e in kept} <= {(e.plateau, e.index) for e in every}
+
+    def windows(plateau, lo: float, hi: float) -> set[tuple[int, int]]:
+        """The plateau's windows that overlap [lo, hi]."""
+        number = gesture.plateaus.index(plateau)
+        edges = np.linspace(plateau.start_s, plateau.end_s, int((plateau.end_s - plateau.start_s) // 0.25) + 1)
+        return {(number, i) for i in range(len(edges) - 1) if edges[i + 1] >= lo and edges[i] <= hi}
+
+    hold = windows(first, middle, middle + 0.1 + HOLD_MARGIN_S)
+    assert hold <= dropped and hold, "every window the hold touches goes"
+    assert windows(second, stuck_from + 0.1, stuck_from + 0.4) <= dropped, "a window the joint sticks through goes"
+    # Nothing far from either goes: the velocity fit (VELOCITY_FIT_S) spreads a stop over its span only.
+    near = hold | windows(second, stuck_from - VELOCITY_FIT_S, stuck_from + 0.5 + VELOCITY_FIT_S)
+    assert dropped <= near, sorted(dropped - near)
     assert any(e.plateau == 0 for e in kept) and len(kept) == len(every) - len(dropped)
 
 
@@ -159,9 +185,9 @@ def test_the_calibration_trusts_each_window_as_its_noise_says() -> None:
 
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, object], object]:
-    """A calibrated run (seed 4) at 0.1 kg, its calibration stored in a file."""
+    """A calibrated run on the UNLIKE servos (seed 1) at 0.1 kg, its calibration stored in a file."""
     path = tmp_path_factory.mktemp("calibration") / "justina.json"
-    result = run(SimulationConfig(**M6, mass_kg=0.1, seed=4, calibrate=True, calibration_file=path))
+    result = run(SimulationConfig(**UNLIKE, mass_kg=0.1, seed=1, calibrate=True, calibration_file=path))
     return result.summary, path
 
 
@@ -173,15 +199,22 @@ def test_a_calibrated_gesture_weighs_within_three_percent(calibrated: tuple[dict
     assert summary["settle_after_gesture_s"] is not None and summary["settle_after_gesture_s"] <= 3.0  # type: ignore[operator]
     assert summary["calibration"] == str(path)
     assert "com_offset_m" not in summary  # the weighing takes the grasp point: no least-squares CoM beside it
-    data = CalibrationData.load(path)  # type: ignore[arg-type]
-    gain = summary["torque_constant_gain"]
-    for j in data.joints:  # the fitted constants are the plant's, to a few percent (k and λ trade off)
-        assert data.torque_gain[j] == pytest.approx(gain[j], rel=0.05)  # type: ignore[index]
+    # The fitted constants are the plant's, within 3σ of the calibration's own σ. Before windows where the swept joint
+    # stuck were left out (weighing.SLIDING_SHARE), this seed's wrist fitted k 7σ and λ 6σ off.
+    check = summary["calibration_check"]
+    assert check["friction_scale_true_undefined"] is None  # type: ignore[index]
+    joints = check["joints"]  # type: ignore[index]
+    assert len(joints) == 2
+    for joint in joints:
+        assert abs(joint["friction_scale_z"]) <= 3.0, joint
+        assert abs(joint["torque_gain_z"]) <= 3.0, joint
+    assert [joint["friction_scale_true"] for joint in joints] != [1.0, 1.0]  # the plant's truth, not the budget's
 
 
 def test_a_stored_calibration_is_reused_and_checked(calibrated: tuple[dict[str, object], object], tmp_path) -> None:
     _, path = calibrated
-    heavier = run(SimulationConfig(**M6, mass_kg=0.5, seed=4, gesture={"enabled": True}, calibration_file=path)).summary
+    heavier = run(SimulationConfig(**UNLIKE, mass_kg=0.5, seed=1, gesture={"enabled": True},
+                                   calibration_file=path)).summary
     assert heavier["report_state"] == "settled" and abs(heavier["error_pct"]) <= 3.0  # type: ignore[arg-type]
     data = json.loads(path.read_text())  # type: ignore[union-attr]
     data["friction_model"] = "m5"
@@ -200,8 +233,8 @@ def test_a_wrong_belief_is_not_handed_back(calibrated: tuple[dict[str, object], 
     """The controller compensating 2x or 0.5x the truth until it knows better: the weighing still finds 0.25 kg
     (the plateaus' friction has a known sign, whatever the controller assumed)."""
     _, path = calibrated
-    summary = run(SimulationConfig(**M6, mass_kg=0.25, seed=4, believed_mass_kg=believed, gesture={"enabled": True},
-                                   calibration_file=path)).summary
+    summary = run(SimulationConfig(**UNLIKE, mass_kg=0.25, seed=1, believed_mass_kg=believed,
+                                   gesture={"enabled": True}, calibration_file=path)).summary
     assert summary["report_state"] == "settled" and abs(summary["error_pct"]) <= 3.0  # type: ignore[arg-type]
 
 

@@ -194,10 +194,18 @@ def test_calibrate_then_a_gesture_weighs_within_3_percent_on_the_sim_gateway_wit
         weighed = json.loads(done.stdout.splitlines()[-1])
         assert weighed["state"] == "settled" and weighed["estimate_reason"] == "weighed", weighed
         assert abs(weighed["mass_kg"] - 0.4) <= 0.03 * 0.4, weighed
-    # Replayed offline: the gesture followed from its plan, weighed with the recorded calibration, as live.
-    # What is compared is the weighed mass: in one CI run the replay's last sample said friction_band instead
-    # (not still, by the replay's estimator), though the weighed ones before it matched live.
-    trace = replay(read_recording(recording)).trace
-    replayed = [mass for mass, reason in zip(trace.mass, trace.reason, strict=True) if reason == "weighed"]
-    assert replayed, set(trace.reason)
-    assert abs(replayed[-1] - weighed["mass_kg"]) <= 0.005 * weighed["mass_kg"], (replayed[-1], weighed)
+    # Replayed offline: the gesture followed from its plan, weighed with the recorded calibration, as live, sample
+    # for sample: every sample the live estimator published a weighed mass for, the replay weighs the same. (The
+    # recording starts mid-run, so the replay's observers start afresh: what is compared is the weighing, which
+    # takes only the samples and the calibration. Its last sample may say otherwise than live's: the replay's rest
+    # detection has seen less.)
+    recorded = read_recording(recording)
+    result = replay(recorded)
+    fed = [j.seq for j in recorded.joint_states if j.seq >= result.summary["replay_from_seq"]
+           and j.seq in {e.seq for e in recorded.live_estimates}]
+    replayed = dict(zip(fed, zip(result.trace.mass, result.trace.reason, strict=True), strict=True))
+    live_weighed = [e for e in recorded.live_estimates if e.reason == "weighed"]
+    assert live_weighed and live_weighed[-1].mass_kg == pytest.approx(weighed["mass_kg"], abs=1e-5)
+    for live in live_weighed:
+        mass, reason = replayed[live.seq]
+        assert reason == "weighed" and mass == pytest.approx(live.mass_kg, rel=1e-6), (live.seq, mass, reason, live)

@@ -66,6 +66,17 @@ gestures a calibration pass), 0.1 / 0.25 / 0.5 kg: calibrated, 1.02% / 0.56% / 0
 and 1.82 → 1.56 (wrist). With the plant's true constants: 0.88% / 0.46% / 0.17% RMS → 0.80% / 0.35% / 0.19%."""
 MAX_GAP_PERIODS = 2.5
 """A window whose samples are ever further apart than this many typical periods is not weighed on."""
+SLIDING_SHARE = 0.5
+"""A window is weighed on only where the swept joint slides the plan's way at this share of its speed or more,
+throughout (by the fitted q̇): the equation takes its friction as the whole budget against the motion, and a
+joint that sticks holds far less. At a plateau's start a wrist with 1.4x BAM's friction stuck for 0.18 s and then
+crept at 0.12 rad/s; its two windows took 0.04 N·m of friction for a budget of 0.63, and the calibration fitted its
+torque constant 8% low, 7σ off the plant's; without them, 0.2σ. The share is not critical: 0.3 and 0.7 left out
+the same windows."""
+HOLD_MARGIN_S = 0.1
+"""Windows starting this soon after the gateway held the arm (its own hold, not the plan's commands: a stalled
+controller, a re-armed Bus Watchdog) are left out with the held samples themselves: the hold's end is a step in
+torque that the fitted velocities smear over about half their span."""
 MAX_MASS_KG = 5.0
 """Upper end of the mass search, kg."""
 GAIN_RANGE = (0.5, 1.5)
@@ -179,10 +190,10 @@ class PlateauWeigher:
         resting = min(max(span, round(RESTING_FIT_S / self.h) // 2 * 2 + 1), (len(t) - 1) // 2 * 2 + 1)
         _, resting_v, resting_std = self._fit(positions, t, resting, typical)
         u = np.array(recording.u)
-        # Where the gateway held the arm itself (it stalled past the motors' Bus Watchdog, and restarted from zero
-        # torque under its start guard), the sweep is not the plan's steady slide from there to its plateau's end:
-        # those windows are left out too (a run on the emulated bus with one such stall read 0.1 kg 7% off, outside 2σ).
-        held = np.flatnonzero(~np.array(recording.following, dtype=bool))
+        # Where the gateway held the arm itself, what acted was its hold, not the plan's commands (a run on the
+        # emulated bus that weighed across a re-armed Bus Watchdog's hold read 0.1 kg 7% off, outside 2σ).
+        held_at = t[~np.array(recording.following, dtype=bool)]
+        slowest = SLIDING_SHARE * gesture.config.speed_rad_s
         out = []
         for number, plateau in enumerate(gesture.plateaus):
             # The plateau's joint slides; the plan holds every other one still (RESTING_FIT_S says why).
@@ -190,16 +201,17 @@ class PlateauWeigher:
             v[:, plateau.joint], velocity_std[plateau.joint] = sliding_v[:, plateau.joint], sliding_std[plateau.joint]
             count = max(1, int((plateau.end_s - plateau.start_s) // window_s))
             edges = np.linspace(plateau.start_s, plateau.end_s, count + 1)
-            in_plateau = held[(t[held] >= plateau.start_s - window_s) & (t[held] <= plateau.end_s)]
-            held_from = t[in_plateau[0]] if in_plateau.size else math.inf
             for window, (start, end) in enumerate(itertools.pairwise(edges)):
                 index = np.flatnonzero((t >= start) & (t <= end))
-                if end >= held_from:
+                if index.size < 3 or np.any((held_at >= start - HOLD_MARGIN_S) & (held_at <= end)):
                     continue
                 # A window with a gap in the samples (a stalled bus) is left out: what acted in it is not known.
-                if index.size >= 3 and np.max(np.diff(t[index])) <= MAX_GAP_PERIODS * typical:
-                    out.append(self._equation(plateau.joint, plateau.direction, index, t, q, v, u,
-                                              (number, window), velocity_std))
+                if np.max(np.diff(t[index])) > MAX_GAP_PERIODS * typical:
+                    continue
+                if np.min(plateau.direction * v[index, plateau.joint]) < slowest:
+                    continue
+                out.append(self._equation(plateau.joint, plateau.direction, index, t, q, v, u, (number, window),
+                                          velocity_std))
         return out
 
     @staticmethod
