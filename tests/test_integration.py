@@ -356,12 +356,13 @@ def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_ma
     """The Dynamixel gateway on an emulated bus whose servos have BAM's m6 gearbox friction, torque constants
     off by up to 10% and Present Current's resolution: the live estimator bounds the mass with the friction
     (``[estimator.friction] model = "auto"``, the default, takes BAM's m6 for the MX motors the bus answers PING
-    as) and the report says ``uncertain``, with bounds that hold it."""
+    as) and the report says ``uncertain``, with bounds that hold it: issue #25's deployment, which forgot
+    ``[estimator.friction]`` and read 0.30 kg as 0.566, settled."""
     summary = run_demo(stack_config(free_port()),
-                       DemoOptions(mass_kg=0.25, gateway="dynamixel", actuators="m6", live=False))
+                       DemoOptions(mass_kg=0.30, gateway="dynamixel", actuators="m6", live=False))
     # Once, on a loaded machine, this ended friction_mismatch (bounds found empty): the bus then lost replies to the
     # emulator's thread switches and its collector (fixed since: gateway/emulator/server.py SWITCH_INTERVAL_S, the
     # services' freeze_startup_objects); now the bounds must be there and hold the mass.
     assert (summary["report_state"], summary["final_reason"]) == ("uncertain", "friction_band"), summary
     assert summary["friction_bounds"] == "m6", "the default, auto: the MX motors' BAM model"
-    assert summary["low_kg"] <= 0.25 <= summary["high_kg"], summary
+    assert summary["low_kg"] <= 0.30 <= summary["high_kg"], summary

@@ -1,9 +1,12 @@
 """The ROS 2 bridge speaks rmw_zenoh's wire format, checked against independent oracles.
 
 No ROS 2 install is available here, so a ROS 2 node is played by a plain Zenoh session that builds every key,
-token and attachment from rmw_zenoh's design document (its repository's ``docs/design.md``) by hand, and decodes
-the CDR with ``rosbags``. Type hashes are checked against the values a ROS 2 Jazzy install publishes
-(``ros2 topic info --verbose``, and the design document's ``std_msgs/String`` example).
+token and attachment from rmw_zenoh's design document (its repository's ``docs/design.md``) by hand. The CDR is
+read and written with ``mcap-ros2-support``, from the standard message definitions written out below, never with
+the ``rosbags`` the bridge encodes with; a publisher's GID is recomputed here as rmw_zenoh derives it (XXH3-128 of
+the publisher's liveliness token, ``rmw_zenoh_cpp/src/detail/liveliness_utils.cpp``). Type hashes are checked
+against the values a ROS 2 Jazzy install publishes (``ros2 topic info --verbose``, and the design document's
+``std_msgs/String`` example).
 """
 
 from __future__ import annotations
@@ -11,13 +14,15 @@ from __future__ import annotations
 import struct
 import time
 from collections.abc import Iterator
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import xxhash
 import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from rosbags.typesys import Stores, get_typestore
+from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from stack_helpers import GRASP_POSE, free_port, plain_session, stack_config, wait_until
 
 from armscale.deploy.config import DeploymentConfig
@@ -33,8 +38,55 @@ PUBLISHED_HASHES = {
     "geometry_msgs/msg/InertiaStamped": "RIHS01_766be45976252babf7f9d8ac4ae7c912a7ceccf71035622529f27518b695aa09",
     "diagnostic_msgs/msg/DiagnosticArray": "RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e",
 }
-ROS = get_typestore(Stores.ROS2_JAZZY)
 JOINTS = ["la_1_joint", "la_2_joint", "la_3_joint", "la_4_joint", "la_5_joint", "la_6_joint", "la_7_joint"]
+
+
+# The .msg files of ROS 2 (rcl_interfaces' builtin_interfaces, common_interfaces), comments left out.
+MSG = {
+    "builtin_interfaces/Time": "int32 sec\nuint32 nanosec",
+    "std_msgs/Header": "builtin_interfaces/Time stamp\nstring frame_id",
+    "sensor_msgs/JointState": "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\n"
+                              "float64[] effort",
+    "geometry_msgs/Vector3": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/Inertia": "float64 m\ngeometry_msgs/Vector3 com\nfloat64 ixx\nfloat64 ixy\nfloat64 ixz\n"
+                             "float64 iyy\nfloat64 iyz\nfloat64 izz",
+    "geometry_msgs/InertiaStamped": "std_msgs/Header header\nInertia inertia",
+    "diagnostic_msgs/KeyValue": "string key\nstring value",
+    "diagnostic_msgs/DiagnosticStatus": "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\n"
+                                        "string name\nstring message\nstring hardware_id\nKeyValue[] values",
+    "diagnostic_msgs/DiagnosticArray": "std_msgs/Header header\nDiagnosticStatus[] status",
+}
+
+
+def _definition(ros_type: str) -> str:
+    """``ros_type``'s definition followed by every other one, as a ROS 2 bag stores a message definition."""
+    package, _, name = ros_type.split("/")
+    top = f"{package}/{name}"
+    return "\n".join([MSG[top], *(f"{'=' * 80}\nMSG: {other}\n{text}" for other, text in MSG.items()
+                                   if other != top)])
+
+
+DECODE = {t: generate_dynamic(t, _definition(t))[t] for t in PUBLISHED_HASHES if t != "std_msgs/msg/String"}
+ENCODE = {t: serialize_dynamic(t, _definition(t))[t] for t in DECODE}
+
+
+def _decode(cdr: bytes, ros_type: str) -> SimpleNamespace:
+    message = DECODE[ros_type](cdr)
+    # Written again from what was read, the message is the very same bytes: nothing unread, no stray padding.
+    assert ENCODE[ros_type](message) == cdr
+    return message
+
+
+def _header(sec: int = 0, nanosec: int = 0) -> dict:
+    return {"stamp": {"sec": sec, "nanosec": nanosec}, "frame_id": ""}
+
+
+def _rmw_zenoh_gid(token: str) -> bytes:
+    """rmw_zenoh's GID of an entity: XXH3-128 of its liveliness key expression, the hash's low 64 bits then its high
+    64 bits, each copied from memory, so little-endian on the machines ROS 2 runs on."""
+    digest = xxhash.xxh3_128_digest(token.encode())  # xxHash's canonical form: high half, then low, big-endian
+    high, low = int.from_bytes(digest[:8], "big"), int.from_bytes(digest[8:], "big")
+    return low.to_bytes(8, "little") + high.to_bytes(8, "little")
 
 
 @pytest.mark.parametrize("ros_type", sorted(PUBLISHED_HASHES))
@@ -75,10 +127,8 @@ def test_the_gid_is_xxh3_128_of_the_token_low_half_first() -> None:
 
 def test_a_goal_is_named_joints_in_any_order_or_one_position_per_joint() -> None:
     def cdr(names: list[str], positions: list[float]) -> bytes:
-        message = ROS.types["sensor_msgs/msg/JointState"](
-            header=messages.header(1.5), name=names, position=np.array(positions, dtype=np.float64),
-            velocity=np.zeros(0), effort=np.zeros(0))
-        return bytes(ROS.serialize_cdr(message, "sensor_msgs/msg/JointState"))
+        return ENCODE["sensor_msgs/msg/JointState"]({"header": _header(1, 500_000_000), "name": names,
+                                                     "position": positions, "velocity": [], "effort": []})
 
     assert messages.goal_positions(cdr([], [0.1 * i for i in range(7)]), JOINTS) == pytest.approx(
         [0.1 * i for i in range(7)])
@@ -107,8 +157,8 @@ def test_the_payload_is_the_reports_mass_and_com_with_zero_inertia() -> None:
     report = MassReport(robot="justina", stamp=3.0, state="settled", mass_kg=0.251, std_kg=0.002, from_settled=False,
                         settled_stamp=3.0, com_offset_m=[0.01, 0.0, 0.1], estimate_reason="still",
                         catalog_match="unknown", catalog_probability=0.6)
-    decoded = ROS.deserialize_cdr(messages.payload_inertia(report, "la_grasp", (0.0, 0.0, 0.0), 1e9 + 0.25),
-                                  "geometry_msgs/msg/InertiaStamped")
+    decoded = _decode(messages.payload_inertia(report, "la_grasp", (0.0, 0.0, 0.0), 1e9 + 0.25),
+                      "geometry_msgs/msg/InertiaStamped")
     assert decoded.header.frame_id == "la_grasp"
     assert (decoded.header.stamp.sec, decoded.header.stamp.nanosec) == (1_000_000_000, 250_000_000)
     assert decoded.inertia.m == 0.251
@@ -149,14 +199,14 @@ def ros_stack() -> Iterator[tuple[zenoh.Session, dict[str, list[tuple[bytes, byt
 
 
 def _statuses(received: dict[str, list[tuple[bytes, bytes]]], name: str) -> list[object]:
-    arrays = [ROS.deserialize_cdr(cdr, "diagnostic_msgs/msg/DiagnosticArray") for cdr, _ in received["diagnostics"]]
+    arrays = [_decode(cdr, "diagnostic_msgs/msg/DiagnosticArray") for cdr, _ in list(received["diagnostics"])]
     return [status for array in arrays for status in array.status if status.name == name]
 
 
-def test_joint_states_decode_with_rosbags_and_carry_rmw_zenohs_attachment(ros_stack) -> None:
+def test_joint_states_decode_with_mcap_ros2_and_carry_rmw_zenohs_attachment(ros_stack) -> None:
     _, received = ros_stack
     cdr, tail = received["joint_states"][-1]
-    message = ROS.deserialize_cdr(cdr, "sensor_msgs/msg/JointState")
+    message = _decode(cdr, "sensor_msgs/msg/JointState")
     assert list(message.name) == JOINTS
     assert len(message.position) == len(message.effort) == 7
     assert abs(message.header.stamp.sec + message.header.stamp.nanosec * 1e-9 - time.time()) < 10.0
@@ -166,6 +216,24 @@ def test_joint_states_decode_with_rosbags_and_carry_rmw_zenohs_attachment(ros_st
     assert abs(source_ns * 1e-9 - time.time()) < 10.0
     sequences = [struct.unpack("<q", t[:8])[0] for _, t in received["joint_states"]]
     assert sequences == sorted(sequences) and len(set(sequences)) == len(sequences)
+
+
+def test_every_attachments_gid_is_xxh3_128_of_its_publishers_token(ros_stack) -> None:
+    # XXH3-128 of the empty input, from xxHash's own sanity tests, as rmw_zenoh lays a GID out.
+    assert _rmw_zenoh_gid("") == (0x99AA06D3014798D86001C324468D497F).to_bytes(16, "little")
+    session, received = ros_stack
+    publishers = {str(reply.ok.key_expr) for reply in session.liveliness().get("@ros2_lv/0/*/*/*/MP/**", timeout=2.0)
+                  if reply.ok is not None}
+    for name, topic in (("joint_states", "%justina%joint_states"), ("payload", "%justina%payload"),
+                        ("diagnostics", "%diagnostics")):
+        tokens = [t for t in publishers if t.split("/")[9] == topic]
+        assert len(tokens) == 1, (topic, publishers)
+        assert received[name] or name == "payload", f"nothing on {topic}"
+        for _, tail in list(received[name]):
+            assert len(tail) == 33 and tail[16] == 16
+            assert tail[17:] == _rmw_zenoh_gid(tokens[0]), topic
+    gids = {_rmw_zenoh_gid(t) for t in publishers}
+    assert len(gids) == len(publishers) == 3
 
 
 def test_liveliness_tokens_announce_the_node_and_its_topics(ros_stack) -> None:
@@ -195,11 +263,8 @@ def test_heartbeats_and_the_mass_report_are_on_diagnostics(ros_stack) -> None:
 
 
 def _put_goal(session: zenoh.Session, positions: list[float], names: list[str]) -> None:
-    message = ROS.types["sensor_msgs/msg/JointState"](
-        header=ROS.types["std_msgs/msg/Header"](stamp=ROS.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
-                                                frame_id=""),
-        name=names, position=np.array(positions, dtype=np.float64), velocity=np.zeros(0), effort=np.zeros(0))
-    cdr = bytes(ROS.serialize_cdr(message, "sensor_msgs/msg/JointState"))
+    cdr = ENCODE["sensor_msgs/msg/JointState"]({"header": _header(), "name": names, "position": positions,
+                                                "velocity": [], "effort": []})
     tail = struct.pack("<qqB", 1, time.time_ns(), 16) + bytes(16)
     session.put(_key("justina/goal", "sensor_msgs/msg/JointState"), cdr, attachment=tail,
                 congestion_control=zenoh.CongestionControl.BLOCK)
@@ -212,7 +277,7 @@ def test_a_joint_state_goal_from_ros_moves_the_arm_and_a_bad_one_is_rejected_on_
     _put_goal(session, goal, JOINTS)
 
     def arrived() -> bool:
-        last = ROS.deserialize_cdr(received["joint_states"][-1][0], "sensor_msgs/msg/JointState")
+        last = _decode(received["joint_states"][-1][0], "sensor_msgs/msg/JointState")
         return bool(np.max(np.abs(np.asarray(last.position) - goal)) < 0.03)
 
     wait_until(arrived, 60.0, "the arm at the ROS goal")

@@ -57,6 +57,9 @@ def test_a_link_cut_costs_a_pause_never_the_arm(hosts: th.TwoHosts, weighed: dic
     # While the arm is unreachable the report keeps the last settled value, flagged stale, with its age.
     assert cut["stale"] and cut["kept_kg"] == pytest.approx(cut["mass_kg"], rel=0.005)
     assert cut["age_s"] >= cut_s - 1.5
+    # The arm stays put: measured here, from the joint states the main computer received over the link; the
+    # gateway's own log line about its hold ("moved at most ... rad") only seconds that.
+    assert cut["observed_drift_rad"] is not None and cut["observed_drift_rad"] < HOLD_RAD
     assert cut["drift_rad"] is not None and cut["drift_rad"] < HOLD_RAD
     assert cut["resettled_s"] < RESETTLE_S and _same(cut["mass_after_kg"], cut["mass_kg"])
 
@@ -64,6 +67,7 @@ def test_a_link_cut_costs_a_pause_never_the_arm(hosts: th.TwoHosts, weighed: dic
 def test_main_computer_supervisor_killed_and_restarted(hosts: th.TwoHosts, weighed: dict) -> None:
     restart = th.main_restart(hosts)
     assert restart["kills"] == [] and restart["same_gateway"]
+    assert restart["observed_drift_rad"] is not None and restart["observed_drift_rad"] < HOLD_RAD
     assert restart["drift_rad"] is not None and restart["drift_rad"] < HOLD_RAD
     # A new estimator weighs afresh; the time includes its start-up (imports, the model) on a loaded machine.
     assert restart["resumed_s"] < RESUME_S + 5.0

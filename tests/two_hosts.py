@@ -287,6 +287,40 @@ def kills(lines: Lines | None, since: float) -> list[str]:
     return [line for word in ("stalled", "SIGKILL", "restarting") for _, line in lines.since(since, word)]
 
 
+REFERENCE_S = 0.5  # where the arm was: the mean of the joint states seen this long before an outage
+SMOOTHING = 10  # consecutive joint states (the observer's every 10th, 0.4 s) averaged against the encoder's noise
+
+
+def observed_drift(before: list[dict], after: list[dict], back: float) -> float | None:
+    """How far the held arm went during an outage, from the joint states the main computer saw: the largest change
+    of any joint, rad, from where it was before (``before``, received until the outage) over the states received
+    from the outage on (``after``) up to the first one the gateway published following commands again: the first
+    active state after a held one, or, when no held state came through, the first active one received after ``back``
+    (when the main computer could hear the arm again; states sent before the outage may arrive only then). Positions
+    are means of :data:`SMOOTHING` consecutive states, as one reading is off by the encoder's noise (±2 counts,
+    3 mrad on Justina). None without states on either side."""
+    if not before or not after:
+        return None
+    reference = [s["q"] for s in before if s["t"] >= before[-1]["t"] - REFERENCE_S]
+    q0 = [sum(joint) / len(reference) for joint in zip(*reference, strict=True)]
+    first_held = next((i for i, s in enumerate(after) if s.get("safe_state", "active") != "active"), None)
+    resumed = next((i for i, s in enumerate(after) if s.get("safe_state", "active") == "active"
+                    and (i > first_held if first_held is not None else s["t"] >= back)), None)
+    held_through = after if resumed is None else after[:resumed + 1]
+    width = min(SMOOTHING, len(held_through))
+    drift = 0.0
+    for i in range(len(held_through) - width + 1):
+        window = [s["q"] for s in held_through[i:i + width]]
+        mean = [sum(joint) / width for joint in zip(*window, strict=True)]
+        drift = max(drift, *(abs(q - r) for q, r in zip(mean, q0, strict=True)))
+    return drift
+
+
+def held(states: list[dict]) -> int:
+    """How many of ``states`` the gateway published while holding the arm itself."""
+    return sum(1 for state in states if state.get("safe_state", "active") != "active")
+
+
 def worst_drift(hosts: TwoHosts, since: float) -> float | None:
     """The gateway's own account of its safe states since ``since``: the most the arm moved while held, rad."""
     assert hosts.arm is not None
@@ -314,12 +348,17 @@ def link_cut(hosts: TwoHosts, cut_s: float) -> dict:
     hosts.link.restore()
     back = time.monotonic()
     again = wait_until(lambda: settled(hosts, back), 30, "settled after the link is back")
+    # The arm as the main computer saw it: before the cut, and from the cut on (what the gateway published while the
+    # link was down comes once it is back, if at all); observed_drift reads them up to the end of the hold.
+    before = observer.of("joint_state", 0.0, lambda s: s["t"] < cut_at)
+    after = observer.of("joint_state", cut_at, lambda s: s["t"] <= again)
     return {
         "mass_kg": mass, "mass_after_kg": settled(hosts, back)[0]["mass_kg"], "resettled_s": again - back,
         "stale": bool(during) and all(r["stale"] for r in during),
         "kept_kg": during[-1]["last_settled_kg"] if during else None,
         "age_s": during[-1]["settled_age_s"] if during else None,
         "same_gateway": gateway_pid(hosts, back) == pid, "kills": kills(hosts.arm, start) + kills(hosts.main, start),
+        "observed_drift_rad": observed_drift(before, after, back), "held_states": held(after),
         "drift_rad": worst_drift(hosts, cut_at),
     }
 
@@ -330,6 +369,7 @@ def main_restart(hosts: TwoHosts) -> dict:
     start = time.monotonic()
     wait_until(lambda: settled(hosts, start), 30, "settled before the kill")
     pid = gateway_pid(hosts, start)
+    before = hosts.observer.of("joint_state")  # this observer goes with the main computer
     hosts.observer.close()
     stop(hosts.main, signal.SIGKILL)
     killed_at = time.monotonic()
@@ -340,10 +380,12 @@ def main_restart(hosts: TwoHosts) -> dict:
     hosts.observer = Observer(hosts.link)
     settled_at = wait_until(lambda: settled(hosts, restarted), 60, "settled after the restart")
     resumed = hosts.observer.of("report", restarted, lambda r: r["state"] in ("estimating", "settled"))
+    after = hosts.observer.of("joint_state", restarted, lambda s: s["t"] <= settled_at)
     return {
         "mass_kg": mass, "mass_after_kg": settled(hosts, restarted)[0]["mass_kg"],
         "resumed_s": resumed[0]["t"] - restarted, "resettled_s": settled_at - restarted,
         "same_gateway": gateway_pid(hosts, restarted) == pid, "kills": kills(hosts.arm, start),
+        "observed_drift_rad": observed_drift(before, after, restarted), "held_states": held(after),
         "drift_rad": worst_drift(hosts, killed_at),
     }
 
