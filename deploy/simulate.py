@@ -6,6 +6,7 @@ it. The same libraries run here as in the distributed services, so the two canno
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,9 +31,8 @@ from armscale.deploy.simulate_summary import (
 from armscale.gateway.safety import JointLimits, SafetyConfig, TorqueLimiter
 from armscale.gateway.sim.actuators import JointActuators
 from armscale.gateway.sim.plant import PlantConfig, SimulatedArm, profile_plant_config
-from armscale.services.controller.pd_gravity import PDGravityController
-from armscale.services.controller.tracking import TrackingController, default_controller
-from armscale.services.controller.trajectory import QuinticTrajectory, limited_duration
+from armscale.services.controller.core import ArmController, ControllerKind, default_controller
+from armscale.services.controller.gesture import GestureScheduler
 from armscale.services.estimator.calibration import CalibrationData
 from armscale.services.estimator.core import EstimatorConfig, MassEstimator
 from armscale.services.estimator.friction_band import friction_servos
@@ -47,7 +47,6 @@ from armscale.shared.profiles import (
     custom_profile,
     load_profile,
     load_robot,
-    tracking_bandwidth,
 )
 from armscale.shared.robot_model import RobotModel
 
@@ -79,7 +78,7 @@ class SimulationConfig(BaseModel):
     tip_frame_type: Literal["body", "joint", "fixed"] | None = Field(
         default=None, description="Which frame a tip name shared by a link and a joint means; default: the link."
     )
-    controller: Literal["tracking", "paper"] | None = Field(
+    controller: ControllerKind | None = Field(
         default=None,
         description="Controller; default: tracking on torque sources, paper with the paper method (the paper's "
         "experiment) or on geared servos (actuators other than ideal, or a friction model).",
@@ -285,14 +284,15 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
         estimator.start_tare()
     tare_name = "none" if tare is None else TARE_OF_THE_RUN
     controller_name = controller_of(config)
-    if controller_name == "paper":
-        controller: PDGravityController | TrackingController = PDGravityController(
-            nominal, np.array(profile.kp), np.array(profile.kd), grasp)
-        trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s, robot=nominal)
-    else:
-        controller = TrackingController(nominal, tracking_bandwidth(nominal, [home, goal], profile.torque_bits), grasp)
-        trajectory = QuinticTrajectory(home, goal, config.mean_speed, t0=config.hold_before_s, robot=nominal,
-                                       min_duration=limited_duration(nominal, home, goal, config.mean_speed))
+    # The gesture is due once the arm has rested at the goal (calibrate's passes make it too), and starts on the
+    # sample it is due at: the lock-step estimator has its plan at once.
+    gestures = GestureScheduler(config.gesture.model_copy(update={"enabled": config.weighs}), nominal, grasp,
+                                config.estimator.friction.model, logging.getLogger(__name__), start_lead_s=0.0)
+    arm = ArmController(nominal, profile, controller_name, config.mean_speed, gestures, home, goal,
+                        hold_after_gesture=True)
+    arm.move(home, goal, config.hold_before_s)  # from the pose the plant starts at, not from its estimate
+    trajectory = arm.trajectory
+    assert trajectory is not None
 
     # The gateways' torque limiter sits between controller and plant here too, as in the distributed system.
     limiter = TorqueLimiter(JointLimits.of(robot), plant.dt, SafetyConfig().torque_rise_time_s)
@@ -305,7 +305,6 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
     changes = sorted(config.payload_changes)
     per_second = round(1.0 / plant.dt)
     gesture: WeighingGesture | None = None
-    gesture_controller: TrackingController | None = None
     settled_since: float | None = None
     gesture_start_s = trajectory.t0 + trajectory.duration + config.gesture.settle_s
     steps = round(_duration(config, gesture_start_s, nominal, grasp, goal) / plant.dt)
@@ -314,28 +313,19 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
             progress("tare pass (empty gripper)" if record_tare else label, step / steps)
         while changes and sample.stamp_s >= changes[0][0]:
             plant.set_payload(payload.model_copy(update={"mass_kg": changes.pop(0)[1]}))
-        if config.weighs and gesture is None and sample.stamp_s >= gesture_start_s:
-            joints = gesture_joints(config.gesture, nominal, grasp, goal)
-            gesture = WeighingGesture(config.gesture, nominal, goal, joints, t0=sample.stamp_s)
-            estimator.start_gesture(gesture)
-            # The sweeps need a steady slide: PD + gravity's soft gains let Justina's joints stick and slip (0.5 kg
-            # read -7 to -12% after calibration, against at most 1% with the tracking controller).
-            omega = tracking_bandwidth(nominal, [goal], profile.torque_bits)
-            gesture_controller = TrackingController(nominal, omega, grasp)
-        q_d, v_d, a_d = trajectory.sample(sample.stamp_s) if gesture is None else gesture.sample(sample.stamp_s)
         believed = tick.confident_mass_kg or config.believed_mass_kg
-        active = controller if gesture_controller is None else gesture_controller
-        # The sweeps' controller runs without its integral: with it, a stored calibration's 0.5 kg run on m6 servos
-        # (tests/test_weighing.py) no longer settled within 16 s; why is not yet known.
-        stamp_s = sample.stamp_s if gesture_controller is None else None
-        command = active.command(tick.q_ekf, tick.v_ekf, q_d, v_d, believed, a_d=a_d, stamp_s=stamp_s)
+        command = arm.command(tick.q_ekf, tick.v_ekf, sample.stamp_s, believed)
+        plans, gestures.plans = gestures.plans, []
+        for plan in plans:  # as gesture/plan tells the estimator in the stack
+            if (followed := estimator.follow_plan(plan)) is not None:
+                gesture = followed
         sample = plant.step(limiter.limit(command.tau, sample.q, plant.velocity_reading()))
         tick = estimator.update(sample)
         trace.t.append(sample.stamp_s)
         trace.q_true.append(plant.q.copy())
         trace.v_true.append(plant.v.copy())
         trace.q_measured.append(sample.q)
-        trace.q_desired.append(q_d)
+        trace.q_desired.append(command.q_desired)
         trace.q_ekf.append(tick.q_ekf)
         if tick.q_smo is not None:  # the SMO runs only where it is used, or with smo_telemetry
             trace.q_smo.append(tick.q_smo)
@@ -377,7 +367,7 @@ def _run(config: SimulationConfig, tare: TareData | None, record_tare: bool, pro
         catalog_probability=report.catalog_probability,
         during_motion_error_pct=during_motion_error_pct(trace, config.mass_kg, config.payload_changes),
         **com_summary(tick, np.array(payload.com_offset, dtype=float)),
-        torque_clamped_ticks=controller.clamp_count + (gesture_controller.clamp_count if gesture_controller else 0),
+        torque_clamped_ticks=arm.clamp_count,
         controller=controller_name,
         **tracking_summary(trace, trajectory, robot),
     )
@@ -433,9 +423,9 @@ def _duration(config: SimulationConfig, gesture_start_s: float, robot: RobotMode
     return max(DEFAULT_DURATION_S, gesture_start_s + gesture.duration + AFTER_GESTURE_S)
 
 
-def controller_of(config: SimulationConfig) -> str:
+def controller_of(config: SimulationConfig) -> ControllerKind:
     """The controller a run uses: the one named; else the tracking controller on torque sources and the paper's
-    PD + gravity with the paper's method or on geared servos (``tracking.default_controller`` says why).
+    PD + gravity with the paper's method or on geared servos (``core.default_controller`` says why).
     ``controller="paper"`` gives every shipped robot's figure from before the tracking controller, digit for digit.
 
     Tracking settles later after its stop than PD + gravity with a tared −20% model (12 s: 1.78 s against

@@ -33,6 +33,8 @@ class GestureScheduler:
         grasp: where the object sits, for the default choice of joints.
         friction_model: the estimator's ``[estimator.friction] model``; ``none`` refuses every gesture (nothing
             would weigh on it).
+        start_lead_s: how far ahead of the newest state a gesture starts, s; simulate's lock-step estimator has
+            the plan at once, so needs none.
 
     Attributes:
         active: the gesture running, or None.
@@ -40,12 +42,13 @@ class GestureScheduler:
     """
 
     def __init__(self, config: GestureConfig, robot: RobotModel, grasp: GraspPoint, friction_model: str,
-                 log: logging.Logger) -> None:
+                 log: logging.Logger, start_lead_s: float = START_LEAD_S) -> None:
         self.config = config
         self.robot = robot
         self.grasp = grasp
         self.friction_model = friction_model
         self.log = log
+        self.start_lead_s = start_lead_s
         self.active: WeighingGesture | None = None
         self.plans: list[GesturePlan] = []
         self._automatic_after: float | None = None  # stamp from which the automatic gesture is due, or None
@@ -66,14 +69,14 @@ class GestureScheduler:
         left = trajectory.t0 + trajectory.duration - stamp
         if left > 0:
             return _rejected(f"the arm is moving to a goal ({left:.1f} s left)", busy=True)
-        return self._start(trajectory.q1, stamp + max(START_LEAD_S, delay_s))
+        return self._start(trajectory.q1, stamp + max(self.start_lead_s, delay_s))
 
     def automatic(self, trajectory: QuinticTrajectory, stamp: float) -> None:
         """Start the automatic gesture when it is due (``[gesture] enabled``, the arm rested long enough)."""
         if self._automatic_after is None or stamp < self._automatic_after or self.active is not None:
             return
         self._automatic_after = None
-        result = self._start(trajectory.q1, stamp + START_LEAD_S)
+        result = self._start(trajectory.q1, stamp + self.start_lead_s)
         if not result.accepted:
             self.log.warning("no weighing gesture at this goal: %s", result.reason)
 

@@ -14,6 +14,9 @@ arm may be far from where the trajectory says it should be by now (the gateway's
 servo). Rather than let PD close that error at once, the controller plans a new quintic from the
 estimated pose to the same goal, and keeps compensating the payload it last knew until the new
 estimator is confident of one again.
+
+Which controller runs, the quintics and the weighing gesture are the controller core's
+(services/controller/core.py), which simulate drives too; this is its Zenoh side.
 """
 
 from __future__ import annotations
@@ -23,20 +26,19 @@ import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
+from armscale.services.controller.core import ArmController, ControllerKind
 from armscale.services.controller.gesture import GestureScheduler
 from armscale.services.controller.memory import GoalMemory
 from armscale.services.controller.pd_gravity import PDGravityController
 from armscale.services.controller.tracking import TrackingController
-from armscale.services.controller.trajectory import QuinticTrajectory, limited_duration
+from armscale.services.controller.trajectory import QuinticTrajectory
 from armscale.shared.gesture import GestureConfig
 from armscale.shared.heartbeat import HeartbeatPublisher
-from armscale.shared.profiles import tracking_bandwidth
 from armscale.shared.schemas.codec import DecodeError, RejectCounter, decode, encode
 from armscale.shared.schemas.command import TorqueCommand
 from armscale.shared.schemas.estimate import StateEstimate
@@ -66,7 +68,7 @@ def _default_goal_dir() -> Path:
 class ControllerServiceConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
     mean_speed: float = Field(default=0.5, gt=0, le=10, description="Quintic mean speed of the largest move, rad/s.")
-    controller: Literal["tracking", "paper"] = Field(
+    controller: ControllerKind = Field(
         default="paper", description="paper: PD + gravity with the profile's gains; tracking: the reference's "
         "dynamics fed forward, gains from the model, moves stretched to the joints' limits (simulate's default on "
         "torque sources, not yet the stack's: the gateway's hold does not keep its integral's share of the load).")
@@ -85,27 +87,14 @@ class ControllerService:
         self.log = context.log
         self.keys = context.keys
         profile = context.profile
-        self.controller: PDGravityController | TrackingController
-        if config.controller == "paper":
-            self.controller = PDGravityController(
-                self.robot, np.array(profile.kp), np.array(profile.kd), profile.grasp_point()
-            )
-        else:
-            poses = [np.array(profile.home_pose), np.array(profile.grasp_pose)]
-            self.controller = TrackingController(self.robot, tracking_bandwidth(self.robot, poses, profile.torque_bits),
-                                                 profile.grasp_point())
-        # The weighing gesture's sweeps need a steady slide, which PD + gravity's soft gains do not give (joints
-        # stick and slip: 0.5 kg read -7 to -12% after calibration in simulate); the tracking controller, without
-        # its integral as in simulate, makes them whatever the move's controller.
-        self.gesture_controller = TrackingController(
-            self.robot, tracking_bandwidth(self.robot, [np.array(profile.grasp_pose)], profile.torque_bits),
-            profile.grasp_point())
+        gestures = GestureScheduler(gesture or GestureConfig(), self.robot, profile.grasp_point(), friction_model,
+                                    self.log)
+        self.arm = ArmController(self.robot, profile, config.controller, config.mean_speed, gestures,
+                                 np.array(profile.home_pose), np.array(profile.grasp_pose))
         # The main loop waits on estimate/state with a timeout (it must beat even without states), which
         # Zenoh's channels cannot do: recv() blocks for good, try_recv() not at all. Hence our Inbox.
         self.inbox = Inbox(maxsize=64)
         self.rejects = RejectCounter(self.log)
-        self.trajectory: QuinticTrajectory | None = None
-        self._pending_goal: np.ndarray | None = None
         self.current = CurrentGoal(q=None, origin="none")
         self._current_publisher: zenoh.Publisher | None = None
         self._previous: StateEstimate | None = None
@@ -114,9 +103,24 @@ class ControllerService:
         self._payload_held_until = 0.0
         self.resumes = 0
         self.memory = GoalMemory(None)  # run() names its file once the session's router is known
-        self.gestures = GestureScheduler(gesture or GestureConfig(), self.robot, profile.grasp_point(),
-                                         friction_model, self.log)
         self._plan_publisher: zenoh.Publisher | None = None
+
+    # The core's state, as the service's own names had it (tests/test_heartbeat.py drives the service by them).
+    @property
+    def controller(self) -> PDGravityController | TrackingController:
+        return self.arm.controller
+
+    @property
+    def trajectory(self) -> QuinticTrajectory | None:
+        return self.arm.trajectory
+
+    @property
+    def _pending_goal(self) -> np.ndarray | None:
+        return self.arm.pending_goal
+
+    @_pending_goal.setter
+    def _pending_goal(self, goal: np.ndarray | None) -> None:
+        self.arm.pending_goal = goal
 
     def run(self, stop: StopFlag) -> int:
         keys, session = self.keys, self.session
@@ -162,7 +166,7 @@ class ControllerService:
         if memory.path is None:
             self.log.info("no router: an accepted goal is not kept for a restarted controller")
         elif (goal := memory.load(self.robot.n)) is not None and self._check_goal(goal) is None:
-            self._pending_goal = np.array(goal.q)
+            self.arm.pending_goal = np.array(goal.q)
             self._set_current(CurrentGoal(q=goal.q, origin="resumed"))
             self.log.info("resuming the last accepted goal %s (from %s)", np.round(goal.q, 3).tolist(), memory.path)
 
@@ -211,7 +215,8 @@ class ControllerService:
 
     def _put_plans(self) -> None:
         """Put the gestures planned (or aborted) since the last call on ``gesture/plan``, for the estimator."""
-        plans, self.gestures.plans = self.gestures.plans, []
+        gestures = self.arm.gestures
+        plans, gestures.plans = gestures.plans, []
         for plan in plans:
             if self._plan_publisher is not None:
                 self._plan_publisher.put(encode(plan))
@@ -224,10 +229,8 @@ class ControllerService:
         except DecodeError as e:
             self.rejects.reject(self.keys.gesture, e)
             return GestureResult(accepted=False, reason=str(e)[:REASON_CHARS])
-        if self._pending_goal is not None:
-            return GestureResult(accepted=False, reason="a goal is about to be taken up", busy=True)
         stamp = None if self._previous is None else self._previous.stamp
-        return self.gestures.request(self.trajectory, stamp, request.delay_s)
+        return self.arm.request_gesture(stamp, request.delay_s)
 
     def _goal_request(self, payload: zenoh.ZBytes | None) -> GoalResult:
         """The answer to a ``goal`` query: its payload decoded and, when valid, accepted."""
@@ -256,25 +259,17 @@ class ControllerService:
             self.rejects.reject(self.keys.goal, DecodeError(reason))
             return GoalResult(accepted=False, reason=reason)
         q = np.array(goal.q)
-        self._pending_goal = q
+        self.arm.pending_goal = q
         self._set_current(CurrentGoal(q=goal.q, origin="accepted"))
         duration_s = None
-        if self._previous is not None:  # where the next quintic will start from (see _command)
-            start = np.array(self._previous.q) if self.trajectory is None else self.trajectory.sample(
-                self._previous.stamp)[0]
-            duration_s = self._trajectory(start, q, 0.0).duration
+        if self._previous is not None:  # planned from the newest state, as the next command will
+            duration_s = self.arm.move_duration(q, np.array(self._previous.q), self._previous.stamp)
         self.log.info("goal %s", np.round(goal.q, 3).tolist())
         try:
             self.memory.store(goal)
         except OSError as e:  # the goal still stands; only a restarted controller would not know it
             self.log.warning("could not keep the goal in %s: %s", self.memory.path, e)
         return GoalResult(accepted=True, duration_s=duration_s)
-
-    def _trajectory(self, start: np.ndarray, goal: np.ndarray, t0: float) -> QuinticTrajectory:
-        """The quintic from ``start`` to ``goal``; for the tracking controller, stretched to the joints' limits."""
-        speed = self.config.mean_speed
-        shortest = 0.0 if self.config.controller == "paper" else limited_duration(self.robot, start, goal, speed)
-        return QuinticTrajectory(start, goal, speed, t0=t0, robot=self.robot, min_duration=shortest)
 
     def _resumed(self, state: StateEstimate, now: float) -> str | None:
         """Why ``state`` does not continue the previous one, or None when it does."""
@@ -298,38 +293,15 @@ class ControllerService:
         return self._payload_kg
 
     def _command(self, state: StateEstimate, now: float) -> TorqueCommand:
-        q_hat, v_hat = np.array(state.q), np.array(state.dq)
         why = self._resumed(state, now)
         self._previous, self._previous_at = state, now
-        if why is not None and self.trajectory is not None:
+        if why is not None and self.arm.resume(why):
             self.resumes += 1
-            if self._pending_goal is None:
-                self._pending_goal = self.trajectory.q1
-            self.trajectory = None  # re-planned below, from where the arm is now
-            self.gestures.abort(f"estimate/state resumed after {why}")
             if self._payload_kg > 0.0:
                 self._payload_held_until = now + PAYLOAD_HOLD_S
             self.log.warning("estimate/state resumed after %s: re-planning to the goal from the estimated pose, "
                              "compensating %.3f kg until the estimator knows the payload", why, self._payload_kg)
-        if self._pending_goal is not None or self.trajectory is None:
-            gesture = self.gestures.reference(state.stamp)
-            if gesture is not None:  # a new goal cuts the gesture short, from where its reference is
-                self.gestures.abort("a new goal")
-            start = q_hat if self.trajectory is None else (
-                self.trajectory.sample(state.stamp)[0] if gesture is None else gesture[0])
-            goal = start if self._pending_goal is None else self._pending_goal
-            self.trajectory = self._trajectory(start, goal, state.stamp)
-            if self._pending_goal is not None:
-                self.gestures.goal_planned(self.trajectory)
-            self._pending_goal = None
-        else:
-            self.gestures.automatic(self.trajectory, state.stamp)
-        gesture = self.gestures.reference(state.stamp)
-        q_d, v_d, a_d = self.trajectory.sample(state.stamp) if gesture is None else gesture
         payload_kg = self._payload(state, now)
-        if gesture is None:
-            command = self.controller.command(q_hat, v_hat, q_d, v_d, payload_kg, a_d=a_d, stamp_s=state.stamp)
-        else:
-            command = self.gesture_controller.command(q_hat, v_hat, q_d, v_d, payload_kg, a_d=a_d, stamp_s=None)
+        command = self.arm.command(np.array(state.q), np.array(state.dq), state.stamp, payload_kg)
         return TorqueCommand(answers_stamp=state.stamp, answers_seq=state.seq, tau=command.tau.tolist(),
-                             payload_mass_kg=payload_kg, q_desired=q_d.tolist())
+                             payload_mass_kg=payload_kg, q_desired=command.q_desired.tolist())

@@ -34,20 +34,6 @@ from armscale.shared.payload import GraspPoint
 from armscale.shared.profiles import TRACKING_GAINS
 from armscale.shared.robot_model import RobotModel
 
-
-def default_controller(method: str, friction: bool) -> str:
-    """The controller of a simulate run that names none: the paper's PD + gravity with the paper's method
-    (``method``, the paper's experiment) or on servos with gearbox friction (``friction``); else tracking. (A
-    deployment's stays the paper's: ControllerServiceConfig says why.)
-
-    On geared servos this controller's stiff PID hunts in the stiction. Justina on m6 servos (simulate --actuators
-    m6) holding 0.1 and 0.25 kg came to rest at 14.7 s and 18.6 s of 20 (7.9 s and 8.1 s of 12 without the
-    integral), 0.07 rad off its path at worst; PD + gravity at 4.7 s and 4.6 s of 12. The calibrated weighing
-    gesture after it read 0.8% mean and 2.8% worst (bench/servos.py m6 calibrated, 15 runs; two 0.1 kg runs never
-    within ±2%) against 0.5% and 1.3%."""
-    return "paper" if method == "paper" or friction else "tracking"
-
-
 MAX_STEP_S = 0.02
 """The longest time between two commands the integral integrates over, s (a stalled loop does not wind it)."""
 
