@@ -55,6 +55,13 @@ def check_deployment(config: DeploymentConfig, source: str = "") -> Deployment:
         except HardwareError as e:
             raise ConfigError(f"{source}gateway.dynamixel: {e}") from e
         motors = arm.models
+    runs = set(config.supervisor.services)
+    if config.estimator.friction.model == "auto" and "gateway" not in runs and runs & {"estimator", "controller"} \
+            and config.gateway.kind == "sim":
+        # Another computer runs the gateway: this file's [gateway] (the default sim) says nothing of its servos.
+        raise ConfigError(f"{source}estimator.friction: model 'auto' takes the servos of the gateway this deployment "
+                          "runs, and it runs none (supervisor.services): name the arm's model ('m6' for MX "
+                          "servos), or 'none' for torque sources, or give the arm computer's [gateway] here too")
     try:
         friction = choose_friction(config.estimator.friction, config.gateway, profile.servos, motors)
         if friction.friction.model != "none":

@@ -131,6 +131,8 @@ def _dynamixel_stack(port: int, device: str) -> DeploymentConfig:
         "gateway": {"kind": "dynamixel", "dynamixel": {
             "port": device, "joints": [j.model_dump() for j in JOINTS], "fault_budget_s": 0.3,
         }},
+        # The emulated MX motors are torque sources here (ideal actuators): written out, as 'auto' would take m6.
+        "estimator": {"friction": {"model": "none"}},
     })
 
 

@@ -82,3 +82,14 @@ def test_a_band_for_servos_bam_never_identified_holds_the_mass_and_never_settles
     assert summary["report_state"] == "uncertain", summary
     assert summary["final_reason"] == "friction_unmodelled", summary
     assert summary["low_kg"] <= 0.30 <= summary["high_kg"], summary
+
+
+def test_a_deployment_that_runs_no_gateway_must_name_the_friction():
+    """Two computers: the main one runs estimator and controller, the arm's computer the gateway. The main file's
+    [gateway] (the default sim) says nothing of the arm's servos, so 'auto' would have guessed torque sources."""
+    main = {"supervisor": {"services": ["estimator", "controller", "reporter"]}}
+    with pytest.raises(ConfigError, match=r"estimator\.friction: model 'auto' .* runs none \(supervisor\.services\)"):
+        _deployment(main)
+    assert _deployment({**main, "estimator": {"friction": {"model": "m6"}}}).estimator.friction.model == "m6"
+    assert _deployment({**main, **_dynamixel(default_model="MX-64(2.0)")}).estimator.friction.servos == ["mx64"] * N
+    assert _deployment({"supervisor": {"services": ["gateway"]}}).estimator.friction.model == "none"

@@ -41,6 +41,8 @@ def _emulated_bus(stack: contextlib.ExitStack, config: DeploymentConfig) -> None
     config.gateway.dynamixel.joints = [
         JointConfig(id=i + 1, model=model) for i, model in enumerate(DEFAULT_MODELS[config.robot])
     ]
+    # The bus answers PING as MX motors but emulates them as torque sources: a deployment on those says so.
+    config.estimator.friction.model = "none"
 
 
 @pytest.mark.parametrize("gateway", ["sim", "dynamixel"])

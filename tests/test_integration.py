@@ -131,6 +131,7 @@ def test_two_machines_by_config_alone():
     main = DeploymentConfig.model_validate({
         "zenoh": {"connect": [endpoint]}, "gateway": {"mode": "lockstep"},
         "supervisor": {"router_listen": [], "services": ["estimator", "controller", "reporter"]},
+        "estimator": {"friction": {"model": "none"}},  # the other supervisor's gateway: a sim plant, torque sources
     })
     with Supervisor(arm), Supervisor(main), plain_session(port) as session:
         StackClient(session, "justina").wait_for(SERVICES, timeout_s=30)
