@@ -348,9 +348,10 @@ def test_a_calibrated_demo_on_emulated_m6_servos_weighs_within_3_percent(tmp_pat
     assert abs(summary["error_pct"]) <= 3.0, summary
     assert summary["low_kg"] <= 0.25 <= summary["high_kg"], summary
     assert summary["calibration"] == str(stale) and CalibrationData.load(stale).reference_kg == 0.25
+    # The replay weighs the recorded gesture as live did: compared at the live estimate's own sample (after it the
+    # recording goes on, and the replay's last sample may say otherwise).
     replayed = replay(read_recording(recording)).summary
-    live = replayed["live_estimated_mass_kg"]
-    assert abs(replayed["estimated_mass_kg"] - live) <= 0.005 * live, replayed
+    assert replayed["replay_vs_live_pct"] is not None and abs(replayed["replay_vs_live_pct"]) <= 0.5, replayed
 
 
 def test_demo_on_emulated_m6_servos_says_it_does_not_know_rather_than_a_wrong_mass():

@@ -204,12 +204,11 @@ def test_calibrate_then_a_gesture_weighs_within_3_percent_on_the_sim_gateway_wit
     fed = [j.seq for j in recorded.joint_states if j.seq >= result.summary["replay_from_seq"]
            and j.seq in {e.seq for e in recorded.live_estimates}]
     replayed = dict(zip(fed, zip(result.trace.mass, result.trace.reason, strict=True), strict=True))
-    live_weighed = [e for e in recorded.live_estimates if e.reason == "weighed"]
+    # Until the recorded gesture is weighed, live still publishes the mass weighed before the recording began,
+    # which the replay never saw: the comparison starts where the replay first weighs.
+    first = next(seq for seq, (_, reason) in replayed.items() if reason == "weighed")
+    live_weighed = [e for e in recorded.live_estimates if e.reason == "weighed" and e.seq >= first]
     assert live_weighed and live_weighed[-1].mass_kg == pytest.approx(weighed["mass_kg"], abs=1e-5)
-    # The recorder may have come up between a sample and its estimate: the first estimates' samples can be missing.
-    compared = [e for e in live_weighed if e.seq in replayed]
-    assert len(compared) >= len(live_weighed) - 2 and all(e.seq < compared[0].seq for e in live_weighed
-                                                          if e.seq not in replayed), (len(compared), len(live_weighed))
-    for live in compared:
+    for live in live_weighed:
         mass, reason = replayed[live.seq]
         assert reason == "weighed" and mass == pytest.approx(live.mass_kg, rel=1e-6), (live.seq, mass, reason, live)
