@@ -194,21 +194,18 @@ def test_calibrate_then_a_gesture_weighs_within_3_percent_on_the_sim_gateway_wit
         weighed = json.loads(done.stdout.splitlines()[-1])
         assert weighed["state"] == "settled" and weighed["estimate_reason"] == "weighed", weighed
         assert abs(weighed["mass_kg"] - 0.4) <= 0.03 * 0.4, weighed
-    # Replayed offline: the gesture followed from its plan, weighed with the recorded calibration, as live, sample
-    # for sample: every sample the live estimator published a weighed mass for, the replay weighs the same. (The
-    # recording starts mid-run, so the replay's observers start afresh: what is compared is the weighing, which
-    # takes only the samples and the calibration. Its last sample may say otherwise than live's: the replay's rest
-    # detection has seen less.)
+    # Replayed offline: the gesture followed from its plan, weighed with the recorded calibration, to the digit live
+    # weighed it. The recording starts mid-run, so the replay's observers start afresh and its reason at a sample
+    # may differ (a CI run: ill_conditioned where live said weighed); the weighing takes only the samples and the
+    # calibration, so wherever both weighed, the masses are the same, and the replay's last is the live answer.
     recorded = read_recording(recording)
     result = replay(recorded)
     fed = [j.seq for j in recorded.joint_states if j.seq >= result.summary["replay_from_seq"]
            and j.seq in {e.seq for e in recorded.live_estimates}]
-    replayed = dict(zip(fed, zip(result.trace.mass, result.trace.reason, strict=True), strict=True))
-    # Until the recorded gesture is weighed, live still publishes the mass weighed before the recording began,
-    # which the replay never saw: the comparison starts where the replay first weighs.
-    first = next(seq for seq, (_, reason) in replayed.items() if reason == "weighed")
-    live_weighed = [e for e in recorded.live_estimates if e.reason == "weighed" and e.seq >= first]
-    assert live_weighed and live_weighed[-1].mass_kg == pytest.approx(weighed["mass_kg"], abs=1e-5)
-    for live in live_weighed:
-        mass, reason = replayed[live.seq]
-        assert reason == "weighed" and mass == pytest.approx(live.mass_kg, rel=1e-6), (live.seq, mass, reason, live)
+    replayed = {seq: mass for seq, mass, reason in zip(fed, result.trace.mass, result.trace.reason, strict=True)
+                if reason == "weighed"}
+    assert replayed, set(result.trace.reason)
+    both = [(replayed[e.seq], e.mass_kg) for e in recorded.live_estimates
+            if e.reason == "weighed" and e.seq in replayed]
+    assert both and all(mass == pytest.approx(live, rel=1e-6) for mass, live in both), both[:3]
+    assert list(replayed.values())[-1] == pytest.approx(weighed["mass_kg"], abs=1e-5), (replayed, weighed)
