@@ -348,6 +348,9 @@ def link_cut(hosts: TwoHosts, cut_s: float) -> dict:
     hosts.link.restore()
     back = time.monotonic()
     again = wait_until(lambda: settled(hosts, back), 30, "settled after the link is back")
+    # The gateway's account of its hold comes when the hold ends, which may be after the report settles again (a CI
+    # run read the log first and found none): wait for it, the test then bounds what it says.
+    wait_until(lambda: worst_drift(hosts, cut_at) is not None, 30, "the gateway's account of its hold")
     # The arm as the main computer saw it: before the cut, and from the cut on (what the gateway published while the
     # link was down comes once it is back, if at all); observed_drift reads them up to the end of the hold.
     before = observer.of("joint_state", 0.0, lambda s: s["t"] < cut_at)
