@@ -316,11 +316,6 @@ def observed_drift(before: list[dict], after: list[dict], back: float) -> float 
     return drift
 
 
-def held(states: list[dict]) -> int:
-    """How many of ``states`` the gateway published while holding the arm itself."""
-    return sum(1 for state in states if state.get("safe_state", "active") != "active")
-
-
 def worst_drift(hosts: TwoHosts, since: float) -> float | None:
     """The gateway's own account of its safe states since ``since``: the most the arm moved while held, rad."""
     assert hosts.arm is not None
@@ -361,7 +356,7 @@ def link_cut(hosts: TwoHosts, cut_s: float) -> dict:
         "kept_kg": during[-1]["last_settled_kg"] if during else None,
         "age_s": during[-1]["settled_age_s"] if during else None,
         "same_gateway": gateway_pid(hosts, back) == pid, "kills": kills(hosts.arm, start) + kills(hosts.main, start),
-        "observed_drift_rad": observed_drift(before, after, back), "held_states": held(after),
+        "observed_drift_rad": observed_drift(before, after, back),
         "drift_rad": worst_drift(hosts, cut_at),
     }
 
@@ -388,7 +383,7 @@ def main_restart(hosts: TwoHosts) -> dict:
         "mass_kg": mass, "mass_after_kg": settled(hosts, restarted)[0]["mass_kg"],
         "resumed_s": resumed[0]["t"] - restarted, "resettled_s": settled_at - restarted,
         "same_gateway": gateway_pid(hosts, restarted) == pid, "kills": kills(hosts.arm, start),
-        "observed_drift_rad": observed_drift(before, after, restarted), "held_states": held(after),
+        "observed_drift_rad": observed_drift(before, after, restarted),
         "drift_rad": worst_drift(hosts, killed_at),
     }
 
